@@ -1,0 +1,533 @@
+"""Scenario configuration: TOML -> validated frozen dataclasses, SI units and local NED inside.
+
+The file may be written in feet (``length_unit = "ft"``, the paper's preset) or metres; every
+length, speed and acceleration is converted once here. Angles and times are never converted.
+Positions are ``[north, east, down]`` in the team frame [m]; a planar scenario (``dimensions =
+2``) may give 2-vector positions, and the down coordinate then comes from ``altitude``.
+
+Any problem raises :class:`ConfigError` whose message names the file, the key and what was
+expected, in one line, e.g.::
+
+    configs/x.toml: limits.alpha: expected a number >= 1, got 0.5
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "ConfigError",
+    "Scenario",
+    "ModelConfig",
+    "Limits",
+    "EmergencyWeights",
+    "ProtectionConfig",
+    "RhcConfig",
+    "FormationConfig",
+    "VehicleConfig",
+    "Obstacle",
+    "TeamFrame",
+    "SimConfig",
+    "load_scenario",
+    "parse_scenario",
+    "DEFAULT_CONFIG",
+    "FT",
+]
+
+FT = 0.3048  # [m per ft], exact
+_LENGTH_UNITS = {"m": 1.0, "ft": FT}
+
+# The embedded default config (the paper's Section VI) ships inside the package's data dir so that
+# `formation sim` works from any directory; configs/ holds the same file for users to copy.
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "data" / "paper_six_uav.toml"
+
+
+class ConfigError(ValueError):
+    """A config file that cannot be used. The message names file, key and expectation."""
+
+
+def _frozen_array(values: Any, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    if shape is not None:
+        a = a.reshape(shape)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Model (1): sampling period and axes; plant-only inner-loop lag."""
+
+    period_s: float
+    dimensions: int  # 2 planar (north, east), 3 full NED
+    inner_loop_tau_s: float = 0.0  # plant lag used by sim/SITL (0 = ideal double integrator)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Emergency limits (3), emergency region (8), and the nominal scaling (2)."""
+
+    v_emergency_m_s: float
+    a_emergency_m_s2: float
+    emergency_box_m: float  # half-width of X_p^ER: |p - p(t_e)|_inf <= this (8)
+    alpha: float  # nominal acceleration limit = a_emergency / alpha (2)
+    beta: float  # nominal speed limit = v_emergency / beta (2)
+
+    @property
+    def v_nominal_m_s(self) -> float:
+        return self.v_emergency_m_s / self.beta
+
+    @property
+    def a_nominal_m_s2(self) -> float:
+        return self.a_emergency_m_s2 / self.alpha
+
+
+@dataclass(frozen=True)
+class EmergencyWeights:
+    """LQR weights of the emergency controller (4): Q = diag(q_pos, q_vel) per axis, R = r I."""
+
+    q_pos: float
+    q_vel: float
+    r: float
+
+
+@dataclass(frozen=True)
+class ProtectionConfig:
+    """Vehicle size and extra separation used to size protection zones (Section V, Fig. 2)."""
+
+    collision_distance_m: float  # two vehicles closer than this (Euclidean) have collided
+    min_separation_m: float = 0.0  # optional extra separation kept even during emergency stops
+
+
+@dataclass(frozen=True)
+class RhcConfig:
+    """Local problem P_i(t) (16), (19)-(22) and the graph (12)."""
+
+    horizon: int
+    d_min_m: float  # (12) arcs to vehicles within this distance
+    max_neighbours: int  # at most this many nearest neighbours; 0 = no limit
+    line_of_sight: bool  # drop arcs whose line of sight crosses an obstacle
+    d_safe_m: float  # (19)
+    rho: float  # (22) slack weight
+    time_limit_s: float  # solver wall-time limit per step
+    w_formation_keeping: float  # 1-norm weight on relative slot errors to neighbours
+    w_formation_flying: float  # 1-norm weight on own slot error vs the moving reference
+    w_terminal: float  # weight on the terminal slot error (joining)
+    w_input: float  # 1-norm input effort
+    right_of_way: bool = True
+    hybrid_speed_relaxation: bool = False
+    mip_rel_gap: float = 1e-4
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """Moving formation: reference r(t) = start + velocity t, slot s_i relative to it [m, NED]."""
+
+    reference_start_m: np.ndarray  # (3,)
+    reference_velocity_m_s: np.ndarray  # (3,)
+    slots_m: np.ndarray  # (n_vehicles, 3), in vehicle order
+
+    def reference_at(self, t_s: float) -> np.ndarray:
+        """Formation reference position r(t), shape (3,)."""
+        return self.reference_start_m + self.reference_velocity_m_s * t_s
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """One vehicle: system id (1..255) and initial state in the team frame."""
+
+    id: int
+    position_m: np.ndarray  # (3,) NED
+    velocity_m_s: np.ndarray  # (3,) NED
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """Axis-aligned box obstacle [m, NED]; planar scenarios use only north/east."""
+
+    min_m: np.ndarray  # (3,)
+    max_m: np.ndarray  # (3,)
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class TeamFrame:
+    """Geodetic origin of the team frame (always degrees and metres AMSL)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation knobs (in-process sim, SITL); every random draw is seeded."""
+
+    duration_s: float
+    seed: int = 0
+    formation_tolerance_m: float = 0.5  # every slot error within this ...
+    formation_hold_s: float = 2.0  # ... for at least this long = "in formation"
+    wind_gust_m_s2: float = 0.0  # std of a random acceleration disturbance
+    position_noise_m: float = 0.0
+    velocity_noise_m_s: float = 0.0
+    peer_delay_steps: int = 0
+    peer_loss: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario. ``source`` is the file it came from (for messages and caching)."""
+
+    name: str
+    source: str
+    length_unit: str
+    model: ModelConfig
+    limits: Limits
+    emergency: EmergencyWeights
+    protection: ProtectionConfig
+    rhc: RhcConfig
+    formation: FormationConfig
+    vehicles: tuple[VehicleConfig, ...]
+    obstacles: tuple[Obstacle, ...]
+    team_frame: TeamFrame
+    sim: SimConfig
+    description: str = ""
+    raw: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_vehicles(self) -> int:
+        return len(self.vehicles)
+
+    @property
+    def unit_scale(self) -> float:
+        """Metres per file length unit (for printing figures in the file's units)."""
+        return _LENGTH_UNITS[self.length_unit]
+
+
+# ----------------------------------------------------------------------------------- validation
+
+
+class _Reader:
+    """Reads one TOML table, remembering which keys were consumed to reject unknown ones."""
+
+    def __init__(self, src: str, table: dict, prefix: str):
+        self.src, self.table, self.prefix = src, table, prefix
+        self.used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.prefix}{key}"
+
+    def fail(self, key: str, expected: str, got: Any = None) -> ConfigError:
+        tail = "" if got is None else f", got {got!r}"
+        return ConfigError(f"{self.src}: {self._key(key)}: expected {expected}{tail}")
+
+    def _get(self, key: str, default: Any) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            if default is _REQUIRED:
+                raise ConfigError(f"{self.src}: {self._key(key)}: missing (required)")
+            return default
+        return self.table[key]
+
+    def number(
+        self,
+        key: str,
+        default: Any = None,
+        *,
+        positive: bool = False,
+        nonneg: bool = False,
+        at_least: float | None = None,
+        at_most: float | None = None,
+    ) -> float:
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(key, "a number", v)
+        v = float(v)
+        if not math.isfinite(v):
+            raise self.fail(key, "a finite number", v)
+        if positive and v <= 0:
+            raise self.fail(key, "a number > 0", v)
+        if nonneg and v < 0:
+            raise self.fail(key, "a number >= 0", v)
+        if at_least is not None and v < at_least:
+            raise self.fail(key, f"a number >= {at_least:g}", v)
+        if at_most is not None and v > at_most:
+            raise self.fail(key, f"a number <= {at_most:g}", v)
+        return v
+
+    def integer(
+        self, key: str, default: Any = None, *, lo: int | None = None, hi: int | None = None
+    ):
+        v = self._get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(key, "an integer", v)
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            lo_s = "-inf" if lo is None else lo
+            hi_s = "inf" if hi is None else hi
+            rng = f"an integer in [{lo_s}, {hi_s}]"
+            raise self.fail(key, rng, v)
+        return v
+
+    def boolean(self, key: str, default: Any = None) -> bool:
+        v = self._get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(key, "true or false", v)
+        return v
+
+    def string(self, key: str, default: Any = None, choices: tuple[str, ...] | None = None) -> str:
+        v = self._get(key, default)
+        if not isinstance(v, str):
+            raise self.fail(key, "a string", v)
+        if choices is not None and v not in choices:
+            raise self.fail(key, "one of " + ", ".join(repr(c) for c in choices), v)
+        return v
+
+    def vector(self, key: str, sizes: tuple[int, ...], default: Any = None) -> list[float]:
+        v = self._get(key, default)
+        what = " or ".join(f"a list of {n} numbers" for n in sizes)
+        if not isinstance(v, list) or len(v) not in sizes:
+            raise self.fail(key, what, v)
+        for e in v:
+            if isinstance(e, bool) or not isinstance(e, int | float) or not math.isfinite(e):
+                raise self.fail(key, what + " (finite)", v)
+        return [float(e) for e in v]
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            known = ", ".join(sorted(self.used))
+            raise ConfigError(
+                f"{self.src}: {self._key(unknown[0])}: unknown key (known keys here: {known})"
+            )
+
+
+_REQUIRED = object()
+
+
+def _sub(src: str, top: _Reader, key: str, required: bool = True) -> _Reader:
+    default = _REQUIRED if required else {}
+    v = top._get(key, default)
+    if not isinstance(v, dict):
+        raise top.fail(key, "a table", v)
+    return _Reader(src, v, f"{key}.")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario file.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, is not valid TOML, or fails validation.
+    """
+    p = Path(path)
+    src = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{src}: cannot read file ({e.strerror or e})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{src}: not valid TOML: {e}") from None
+    return parse_scenario(data, src)
+
+
+def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
+    """Validate a parsed TOML document (see :func:`load_scenario`)."""
+    top = _Reader(src, data, "")
+    unit = top.string("length_unit", "m", choices=tuple(_LENGTH_UNITS))
+    L = _LENGTH_UNITS[unit]
+    name = top.string("name", Path(src).stem)
+    description = top.string("description", "")
+
+    r = _sub(src, top, "model")
+    period = r.number("period_s", _REQUIRED, positive=True, at_most=10.0)
+    dims = r.integer("dimensions", 2, lo=2, hi=3)
+    model = ModelConfig(period, dims, r.number("inner_loop_tau_s", 0.0, nonneg=True))
+    altitude = r.number("altitude", 10.0 / L) * L  # planar flight height above origin
+    r.finish()
+
+    r = _sub(src, top, "limits")
+    alpha = r.number("alpha", _REQUIRED, at_least=1.0)
+    beta = r.number("beta", _REQUIRED, at_least=1.0)
+    limits = Limits(
+        v_emergency_m_s=r.number("v_emergency", _REQUIRED, positive=True) * L,
+        a_emergency_m_s2=r.number("a_emergency", _REQUIRED, positive=True) * L,
+        emergency_box_m=r.number("emergency_box", _REQUIRED, positive=True) * L,
+        alpha=alpha,
+        beta=beta,
+    )
+    r.finish()
+
+    r = _sub(src, top, "emergency")
+    # Weights are dimensionless numbers on SI states; see companion/emergency.py.
+    weights = EmergencyWeights(
+        q_pos=r.number("lqr_q_pos", 1.0, positive=True),
+        q_vel=r.number("lqr_q_vel", 1.0, nonneg=True),
+        r=r.number("lqr_r", 1.0, positive=True),
+    )
+    r.finish()
+
+    r = _sub(src, top, "protection")
+    protection = ProtectionConfig(
+        collision_distance_m=r.number("collision_distance", _REQUIRED, positive=True) * L,
+        min_separation_m=r.number("min_separation", 0.0, nonneg=True) * L,
+    )
+    r.finish()
+
+    r = _sub(src, top, "rhc")
+    rhc = RhcConfig(
+        horizon=r.integer("horizon", 10, lo=1, hi=100),
+        d_min_m=r.number("d_min", _REQUIRED, positive=True) * L,
+        max_neighbours=r.integer("max_neighbours", 2, lo=0, hi=64),
+        line_of_sight=r.boolean("line_of_sight", True),
+        d_safe_m=r.number("d_safe", 0.0, nonneg=True) * L,
+        rho=r.number("rho", 10.0, nonneg=True),
+        time_limit_s=r.number("time_limit_s", 0.5 * period, positive=True),
+        w_formation_keeping=r.number("w_formation_keeping", 1.0, nonneg=True),
+        w_formation_flying=r.number("w_formation_flying", 1.0, nonneg=True),
+        w_terminal=r.number("w_terminal", 5.0, nonneg=True),
+        w_input=r.number("w_input", 0.1, nonneg=True),
+        right_of_way=r.boolean("right_of_way", True),
+        hybrid_speed_relaxation=r.boolean("hybrid_speed_relaxation", False),
+        mip_rel_gap=r.number("mip_rel_gap", 1e-4, nonneg=True, at_most=1.0),
+    )
+    r.finish()
+
+    def pos3(rd: _Reader, key: str, default: Any = _REQUIRED) -> np.ndarray:
+        v = rd.vector(key, (2, 3) if dims == 2 else (3,), default)
+        if len(v) == 2:
+            v = [v[0], v[1], -altitude / L]
+        return np.array(v) * L
+
+    def vel3(rd: _Reader, key: str, default: Any) -> np.ndarray:
+        v = rd.vector(key, (2, 3) if dims == 2 else (3,), default)
+        if len(v) == 2:
+            v = [v[0], v[1], 0.0]
+        return np.array(v) * L
+
+    r = _sub(src, top, "formation")
+    ref0 = pos3(r, "reference_start")
+    refv = vel3(r, "reference_velocity", [0.0, 0.0])
+    slots_raw = r._get("slots", _REQUIRED)
+    if not isinstance(slots_raw, list) or not slots_raw:
+        raise r.fail("slots", "a non-empty list of [north, east(, down)] offsets", slots_raw)
+    slots = []
+    for k, s in enumerate(slots_raw):
+        rk = _Reader(src, {f"slots[{k}]": s}, "formation.")
+        v = rk.vector(f"slots[{k}]", (2, 3) if dims == 2 else (3,), _REQUIRED)
+        slots.append((v + [0.0])[:3] if len(v) == 2 else v)
+    r.finish()
+    slots_m = np.array(slots) * L
+
+    vehicles_raw = top._get("vehicles", _REQUIRED)
+    if not isinstance(vehicles_raw, list) or not vehicles_raw:
+        raise top.fail("vehicles", "a non-empty array of tables [[vehicles]]", vehicles_raw)
+    vehicles = []
+    for k, vt in enumerate(vehicles_raw):
+        if not isinstance(vt, dict):
+            raise top.fail(f"vehicles[{k}]", "a table", vt)
+        rv = _Reader(src, vt, f"vehicles[{k}].")
+        vid = rv.integer("id", k + 1, lo=1, hi=250)
+        vehicles.append(
+            VehicleConfig(
+                vid,
+                _frozen_array(pos3(rv, "position")),
+                _frozen_array(vel3(rv, "velocity", [0.0, 0.0] if dims == 2 else [0.0] * 3)),
+            )
+        )
+        rv.finish()
+    ids = [v.id for v in vehicles]
+    if len(set(ids)) != len(ids):
+        raise top.fail("vehicles", "distinct vehicle ids", ids)
+    if len(slots) != len(vehicles):
+        raise ConfigError(
+            f"{src}: formation.slots: expected one slot per vehicle ({len(vehicles)}), "
+            f"got {len(slots)}"
+        )
+
+    obstacles = []
+    obs_raw = top._get("obstacles", [])
+    if not isinstance(obs_raw, list):
+        raise top.fail("obstacles", "an array of tables [[obstacles]]", obs_raw)
+    for k, ot in enumerate(obs_raw):
+        if not isinstance(ot, dict):
+            raise top.fail(f"obstacles[{k}]", "a table", ot)
+        ro = _Reader(src, ot, f"obstacles[{k}].")
+        lo = ro.vector("min", (2, 3) if dims == 2 else (3,), _REQUIRED)
+        hi = ro.vector("max", (2, 3) if dims == 2 else (3,), _REQUIRED)
+        oname = ro.string("name", f"obstacle{k + 1}")
+        ro.finish()
+        if len(lo) != len(hi) or any(a >= b for a, b in zip(lo, hi, strict=False)):
+            raise ro.fail("max", "every component greater than min", hi)
+        if len(lo) == 2:  # planar obstacles extend over all heights
+            lo, hi = lo + [-1e4 / L], hi + [1e4 / L]
+        obstacles.append(
+            Obstacle(_frozen_array(np.array(lo) * L), _frozen_array(np.array(hi) * L), oname)
+        )
+
+    r = _sub(src, top, "team_frame", required=False)
+    team_frame = TeamFrame(
+        lat_deg=r.number("lat_deg", 47.397742, at_least=-90, at_most=90),
+        lon_deg=r.number("lon_deg", 8.545594, at_least=-180, at_most=180),
+        alt_m=r.number("alt_m", 488.0),
+    )
+    r.finish()
+
+    r = _sub(src, top, "sim", required=False)
+    sim = SimConfig(
+        duration_s=r.number("duration_s", 60.0, positive=True),
+        seed=r.integer("seed", 0, lo=0),
+        formation_tolerance_m=r.number("formation_tolerance", 0.5 / L, positive=True) * L,
+        formation_hold_s=r.number("formation_hold_s", 2.0, nonneg=True),
+        wind_gust_m_s2=r.number("wind_gust", 0.0, nonneg=True) * L,
+        position_noise_m=r.number("position_noise", 0.0, nonneg=True) * L,
+        velocity_noise_m_s=r.number("velocity_noise", 0.0, nonneg=True) * L,
+        peer_delay_steps=r.integer("peer_delay_steps", 0, lo=0, hi=100),
+        peer_loss=r.number("peer_loss", 0.0, nonneg=True, at_most=1.0),
+    )
+    r.finish()
+    top.finish()
+
+    scenario = Scenario(
+        name=name,
+        source=src,
+        length_unit=unit,
+        model=model,
+        limits=limits,
+        emergency=weights,
+        protection=protection,
+        rhc=rhc,
+        formation=FormationConfig(_frozen_array(ref0), _frozen_array(refv), _frozen_array(slots_m)),
+        vehicles=tuple(vehicles),
+        obstacles=tuple(obstacles),
+        team_frame=team_frame,
+        sim=sim,
+        description=description,
+        raw=data,
+    )
+    _check_start_geometry(scenario)
+    return scenario
+
+
+def _check_start_geometry(s: Scenario) -> None:
+    """Refuse starts where vehicles already overlap (closer than the collision distance)."""
+    d = s.protection.collision_distance_m
+    axes = s.model.dimensions
+    for a in range(len(s.vehicles)):
+        for b in range(a + 1, len(s.vehicles)):
+            va, vb = s.vehicles[a], s.vehicles[b]
+            sep = float(np.linalg.norm(va.position_m[:axes] - vb.position_m[:axes]))
+            if sep < d:
+                raise ConfigError(
+                    f"{s.source}: vehicles[{b}].position: expected vehicle {vb.id} at least the "
+                    f"collision distance ({d / s.unit_scale:g} {s.length_unit}) from vehicle "
+                    f"{va.id}, got {sep / s.unit_scale:g} {s.length_unit}"
+                )

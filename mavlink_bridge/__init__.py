@@ -1,0 +1,1 @@
+"""All MAVLink I/O of formation: connections, autopilot adapters, peer exchange, signing, tlogs."""
