@@ -123,6 +123,7 @@ class RhcConfig:
     right_of_way: bool = True
     hybrid_speed_relaxation: bool = False
     mip_rel_gap: float = 1e-4
+    peer_timeout_s: float = 1.0  # a peer not heard of for longer is a worst-case obstacle
 
 
 @dataclass(frozen=True)
@@ -398,6 +399,7 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         right_of_way=r.boolean("right_of_way", True),
         hybrid_speed_relaxation=r.boolean("hybrid_speed_relaxation", False),
         mip_rel_gap=r.number("mip_rel_gap", 1e-4, nonneg=True, at_most=1.0),
+        peer_timeout_s=r.number("peer_timeout_s", 1.0, positive=True),
     )
     r.finish()
 
