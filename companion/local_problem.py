@@ -1,0 +1,1101 @@
+"""Local problem P_i(t) of Borrelli, Keviczky and Balas: (16) with the slacks (19)-(22), in HiGHS.
+
+One highspy model per *structure* (horizon N, neighbour count, obstacle count, planar or 3-D) is
+built once and cached (:class:`LocalProblemCache`); each step changes only column bounds, row
+bounds and the big-M coefficients of the free binaries, in batches. Everything else (the logic
+state of the neighbours, the hybrid speed relaxation, which pairs can meet) is expressed through
+bounds, so the structure never changes with the emergency pattern.
+
+Formulation (the only place where each constraint family lives is :class:`_Structure`):
+
+* Variables: states ``x_k^v`` (k = 0..N) and inputs ``u_k^v`` (k = 0..N-1) of vehicle i (v = 0)
+  and of each neighbour (v = 1..k); per pair and step a slack ``eps`` (20)(21) and 2 n_axes
+  binaries; per vehicle, obstacle and step 2 n_axes binaries; auxiliaries for the 1-norms.
+* Dynamics and initial state (16e): rows ``x_{k+1} - A x_k - B u_k = 0``; ``x_0`` fixed by its
+  column bounds to the measured state.
+* Nominal boxes (2): column bounds ``|u_k| <= a_nom`` (k = 0..N-1), ``|v_k| <= v_nom``
+  (k = 1..N). With ``relax_xi_v`` (Section V-A) the speed box becomes the emergency box (3)
+  ``|v_k| <= v_er`` and the Xi_v rows are switched off; the input box stays nominal.
+* Xi_v (16c) for i and (16d) for nominal neighbours: rows ``H v_k <= h``, k = 0..N (k = 0 is a
+  check of the measured speed, as the paper writes ``k >= 0``).
+* A neighbour in emergency (logic state 1, the ELSE branch of (16)) is predicted by the emergency
+  controller ``u = -K (x - r_e)`` (4): its states and inputs are rolled out with ``A - B K`` and
+  fixed through ``lb = ub``; its (16d) rows and obstacle rows are switched off.
+* Terminal set X_f: ``x_N`` velocity in Xi_v (already (16c)(16d) at k = N) and the avoidance
+  rows (16a)(16b) kept at k = N as well, i.e. ``X_f = {x : v in Xi_v, zones disjoint}``; the
+  joining cost pulls ``p_N`` to its slot. No terminal box (it would make far-away joins
+  infeasible, which the scheme would turn into needless emergencies).
+* Pair avoidance (16a) i-j and (16b) neighbour-neighbour, with the slack form (19)-(21), k = 1..N:
+  for each side s = (axis a, sign sigma) a binary ``b_s``, exactly one side selected
+  (``sum_s b_s = 1``; symmetry breaking, equivalent to ">= 1"), and the row
+  ``sigma (p_v - p_w)_a + d_safe eps - M_s b_s >= L_s`` with ``M_s = c - L_s``,
+  ``c = 2 hw + d_safe``: when ``b_s = 1`` it reads ``sigma (p_v - p_w)_a >= 2 hw + d_safe (1 -
+  eps)``, i.e. (19) with ``g = 2 hw + d_safe - sigma (p_v - p_w)_a``; ``eps`` costs ``rho`` (22).
+  A pair may come as close as 2 hw (hard) but pays to be within 2 hw + d_safe.
+* Box obstacles, k = 1..N, every nominal vehicle: the vehicle box of half-width
+  ``obstacle_margin`` outside the obstacle box, ``sigma p_a - M_s b_s >= L_s``, exactly one side.
+  Hard (no slack).
+* Big-M from reachable sets: ``L_s`` is the smallest value of ``sigma (p_v - p_w)_a`` (or
+  ``sigma p_a``) over the reachable intervals of both vehicles at step k from their current states
+  under the input box and the speed box (exact for the double integrator: greedy
+  max/min acceleration clipped by the speed box, :func:`reachable_intervals`); emergency
+  neighbours have degenerate intervals. ``M_s = c - L_s`` is therefore the smallest valid M.
+* Pruning: with the upper value ``U_s``: a side with ``U_s < 2 hw`` (``< c`` for obstacles) is
+  impossible: ``b_s`` fixed to 0 and its row switched off; if some side has ``L_s >= c`` the
+  pair/step is guaranteed: one such side (the right-of-way one if possible) is fixed to 1, the
+  others to 0, ``eps`` to 0, the rows switched off. Only the rest are free binaries.
+* Costs (1-norms through auxiliaries ``t >= +-(e)``): formation flying
+  ``w_ff |p_k^v - (r_k + s_v)|_1`` k = 1..N-1 for every vehicle; joining (terminal)
+  ``w_terminal |p_N^v - (r_N + s_v)|_1``; formation keeping
+  ``w_fk |(p_k^i - p_k^j) - (s_i - s_j)|_1`` k = 1..N for each neighbour j; optional velocity
+  tracking ``w_velocity |v_k^v - v_ref|_1`` k = 1..N (damping; off by default); input effort
+  ``w_input |u_k^v|_1``; slacks ``rho eps`` (22); right of way (below). Costs of an emergency
+  neighbour are constants (its trajectory is fixed) and are part of the reported objective.
+* Right of way (Section V): for each pair both vehicles compute the same preferred side from
+  shared data (:func:`right_of_way_side`): if the pair is closing, the vehicle with the higher
+  id ends up on the right-hand side of the relative velocity ``v_hi - v_lo`` (seen from the
+  lower id; the rule is symmetric, both swerve to their right as in the rules of the air);
+  otherwise the side that separates them now. Each non-preferred binary of the pair costs
+  ``w_right_of_way`` per step, so i's prediction of j agrees with j's own plan more often.
+
+Speed techniques, measured one at a time (tools/bench_milp.py, planar N = 10, 2 neighbours, 2
+obstacles, 200 paper-scenario states, time limit off, shared 2-core machine): see
+``SPEED_TABLE`` below, filled from the measurements reported with the commit.
+
+Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiGHS).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+
+import highspy
+import numpy as np
+
+from companion.model import LinearModel
+
+__all__ = [
+    "SolveStatus",
+    "LocalProblemParams",
+    "LocalInput",
+    "SolverStats",
+    "LocalResult",
+    "LocalProblem",
+    "LocalProblemCache",
+    "reachable_intervals",
+    "right_of_way_side",
+    "emergency_rollout",
+    "SPEED_TABLE",
+]
+
+log = logging.getLogger(__name__)
+
+_INF = highspy.kHighsInf
+
+SPEED_TABLE = """
+See the report of issue 3 (local MILP) for the measured table; summary (p95 ms, reused model):
+textbook constant big-M, no pruning                                 -> see tools/bench_milp.py
+"""
+
+
+class SolveStatus(enum.Enum):
+    """Outcome of one solve of P_i(t)."""
+
+    OPTIMAL = "optimal"  # within mip_rel_gap
+    FEASIBLE = "feasible"  # incumbent at the time limit (gap in stats)
+    INFEASIBLE = "infeasible"  # P_i(t) has no solution: emergency (18)
+    TIMEOUT = "timeout"  # no feasible point by the deadline: emergency
+    ERROR = "error"  # solver trouble: emergency
+
+
+@dataclass(frozen=True)
+class LocalProblemParams:
+    """Data of P_i(t) that does not change from step to step.
+
+    Parameters
+    ----------
+    model : LinearModel
+        Double integrator (1), ``companion.model.double_integrator(Ts, n_axes)``.
+    horizon : int
+        N >= 1.
+    v_nominal_m_s, a_nominal_m_s2 : float
+        Nominal boxes (2), per axis.
+    v_emergency_m_s, a_emergency_m_s2 : float
+        Emergency boxes (3); ``v_emergency`` is the speed box of the relaxation (V-A).
+    xi_v_H, xi_v_h : ndarray, shapes (r, n_axes), (r,)
+        Xi_v = {v : H v <= h}, rows (16c)(16d).
+    zone_half_width_m : float
+        Protection zone half-width hw; pairs need ``|p_i - p_j|_inf >= 2 hw`` (16a)(16b).
+    obstacle_margin_m : float
+        Vehicle box half-width kept outside every obstacle box.
+    d_safe_m, rho : float
+        (19)-(22).
+    w_formation_keeping, w_formation_flying, w_terminal, w_input : float
+        1-norm weights.
+    K_emergency : ndarray, shape (n_axes, 2 n_axes)
+        LQR gain of the emergency controller (4).
+    right_of_way : bool
+        Right-of-way weights on the pair binaries (Section V).
+    time_limit_s : float
+        HiGHS wall-time limit per solve (``inf`` = off).
+    mip_rel_gap : float
+        HiGHS relative MIP gap.
+    w_velocity_tracking : float
+        Optional 1-norm weight on ``v_k - v_ref`` (damping), 0 = off (no rows built).
+    w_right_of_way : float
+        Cost per non-preferred pair binary per step.
+    presolve : bool
+        HiGHS presolve.
+    """
+
+    model: LinearModel
+    horizon: int
+    v_nominal_m_s: float
+    a_nominal_m_s2: float
+    v_emergency_m_s: float
+    a_emergency_m_s2: float
+    xi_v_H: np.ndarray
+    xi_v_h: np.ndarray
+    zone_half_width_m: float
+    obstacle_margin_m: float
+    d_safe_m: float
+    rho: float
+    w_formation_keeping: float
+    w_formation_flying: float
+    w_terminal: float
+    w_input: float
+    K_emergency: np.ndarray
+    right_of_way: bool = True
+    time_limit_s: float = 0.1
+    mip_rel_gap: float = 1e-4
+    w_velocity_tracking: float = 0.0
+    w_right_of_way: float = 0.05
+    presolve: bool = True
+    # benchmarking switches (defaults = the fast formulation)
+    reachable_big_m: bool = True  # False: one constant M per family (textbook)
+    prune: bool = True  # False: every binary free
+    exactly_one_side: bool = True  # False: sum b >= 1
+
+    def __post_init__(self) -> None:
+        n = self.model.n_axes
+        if self.model.n_states != 2 * n or self.model.n_inputs != n:
+            raise ValueError("LocalProblem needs a double-integrator-shaped model [p; v], u = a")
+        H = np.array(self.xi_v_H, dtype=float).reshape(-1, n)
+        h = np.array(self.xi_v_h, dtype=float).reshape(-1)
+        K = np.array(self.K_emergency, dtype=float).reshape(n, 2 * n)
+        if H.shape[0] != h.shape[0]:
+            raise ValueError("xi_v_H and xi_v_h disagree in row count")
+        if self.horizon < 1:
+            raise ValueError("horizon must be >= 1")
+        for arr in (H, h, K):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError("non-finite Xi_v or K")
+            arr.setflags(write=False)
+        object.__setattr__(self, "xi_v_H", H)
+        object.__setattr__(self, "xi_v_h", h)
+        object.__setattr__(self, "K_emergency", K)
+
+    @property
+    def n_axes(self) -> int:
+        return self.model.n_axes
+
+
+@dataclass(frozen=True)
+class LocalInput:
+    """Data of P_i(t) at time t (team NED frame, SI).
+
+    Shapes: ``x_self`` (2 n,), ``x_neighbours`` (k, 2 n), ``neighbour_emergency`` (k,) bool,
+    ``neighbour_r_e`` (k, 2 n), ``slot_self_m`` (n,), ``slot_neighbours_m`` (k, n),
+    ``reference_m`` (N + 1, n) = r(t + k Ts), ``reference_velocity_m_s`` (n,), ``obstacles``
+    (o, 2, n) boxes [min, max]. ``relax_xi_v``: hybrid speed relaxation (V-A).
+    """
+
+    x_self: np.ndarray
+    x_neighbours: np.ndarray
+    neighbour_emergency: np.ndarray
+    neighbour_r_e: np.ndarray
+    self_id: int
+    neighbour_ids: tuple[int, ...]
+    slot_self_m: np.ndarray
+    slot_neighbours_m: np.ndarray
+    reference_m: np.ndarray
+    reference_velocity_m_s: np.ndarray
+    obstacles: np.ndarray
+    relax_xi_v: bool = False
+
+
+@dataclass(frozen=True)
+class SolverStats:
+    """HiGHS statistics of one solve."""
+
+    status: SolveStatus
+    solve_time_s: float
+    nodes: int
+    mip_gap: float
+    objective: float
+    n_binaries: int
+    n_binaries_free: int
+    warm_started: bool
+    model_status: str = ""
+
+
+@dataclass(frozen=True)
+class LocalResult:
+    """Result of P_i(t): the plan (when feasible) and the solver statistics.
+
+    ``u0`` (n,) is the input to apply (17); ``states_self`` (N + 1, 2 n), ``inputs_self`` (N, n),
+    ``states_neighbours`` (k, N + 1, 2 n), ``inputs_neighbours`` (k, N, n), ``slacks``
+    (n_pairs, N) the eps of (19) for k = 1..N (pairs: (i, j) for each neighbour, then
+    neighbour pairs in lexicographic order). All plan arrays are None when not feasible.
+    """
+
+    status: SolveStatus
+    stats: SolverStats
+    u0: np.ndarray | None = None
+    states_self: np.ndarray | None = None
+    inputs_self: np.ndarray | None = None
+    states_neighbours: np.ndarray | None = None
+    inputs_neighbours: np.ndarray | None = None
+    slacks: np.ndarray | None = None
+    binaries_pairs: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def feasible(self) -> bool:
+        return self.status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE) and self.u0 is not None
+
+    @property
+    def objective(self) -> float:
+        return self.stats.objective
+
+
+# ------------------------------------------------------------------------------ shared helpers
+
+
+def emergency_rollout(
+    model: LinearModel, K: np.ndarray, x0: np.ndarray, r_e: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prediction of a vehicle in emergency, the ELSE branch of (16): ``u = -K (x - r_e)`` (4).
+
+    Returns states (N + 1, 2 n) and inputs (N, n).
+    """
+    xs = np.empty((horizon + 1, model.n_states))
+    us = np.empty((horizon, model.n_inputs))
+    xs[0] = x0
+    for k in range(horizon):
+        us[k] = -K @ (xs[k] - r_e)
+        xs[k + 1] = model.A @ xs[k] + model.B @ us[k]
+    return xs, us
+
+
+def reachable_intervals(
+    x0: np.ndarray, period_s: float, horizon: int, a_max: float, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact per-axis reachable position intervals of the double integrator (1).
+
+    Under ``|u| <= a_max`` and ``|v_k| <= v_max`` (k >= 1), the largest position at step k comes
+    from the greedy input ``u = clip((v_max - v)/Ts, -a_max, a_max)`` (position is increasing in
+    every earlier velocity), the smallest symmetrically.
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (m, 2 n)
+        Current states of m vehicles.
+    v_max : ndarray, shape (m, n)
+
+    Returns
+    -------
+    lo, hi : ndarray, shape (m, N + 1, n)
+    """
+    n = x0.shape[1] // 2
+    Ts = period_s
+    p_hi = x0[:, :n].copy()
+    v_hi = x0[:, n:].copy()
+    p_lo = p_hi.copy()
+    v_lo = v_hi.copy()
+    lo = np.empty((x0.shape[0], horizon + 1, n))
+    hi = np.empty_like(lo)
+    lo[:, 0] = p_lo
+    hi[:, 0] = p_hi
+    for k in range(horizon):
+        u = np.clip((v_max - v_hi) / Ts, -a_max, a_max)
+        p_hi = p_hi + Ts * v_hi + 0.5 * Ts**2 * u
+        v_hi = v_hi + Ts * u
+        u = np.clip((-v_max - v_lo) / Ts, -a_max, a_max)
+        p_lo = p_lo + Ts * v_lo + 0.5 * Ts**2 * u
+        v_lo = v_lo + Ts * u
+        lo[:, k + 1] = p_lo
+        hi[:, k + 1] = p_hi
+    return lo, hi
+
+
+def right_of_way_side(
+    id_a: int, x_a: np.ndarray, id_b: int, x_b: np.ndarray, n_axes: int
+) -> tuple[int, int]:
+    """Preferred side of the pair (a, b) by the right-of-way rule (Section V).
+
+    Both vehicles evaluate it from shared data (ids and states at time t) and get the same
+    answer. Let lo/hi be the lower/higher id, ``d = p_hi - p_lo``, ``w = v_hi - v_lo``. If the
+    pair is closing (``d . w < 0``) the preferred final geometry puts hi on the right-hand side of
+    ``w`` (north/east plane, right of (n, e) is (-e, n)): both swerve to their right. Otherwise
+    the side that separates them now (largest ``|d_a|``).
+
+    Returns
+    -------
+    (axis, sign) : tuple of int
+        The preferred side for ``sigma (p_a - p_b)_axis >= ...`` with sign in {+1, -1}.
+    """
+    n = n_axes
+    if id_a < id_b:
+        lo_x, hi_x, flip = x_a, x_b, -1  # side is for p_a - p_b = -(p_hi - p_lo)
+    else:
+        lo_x, hi_x, flip = x_b, x_a, 1
+    d = hi_x[:n] - lo_x[:n]
+    w = hi_x[n : 2 * n] - lo_x[n : 2 * n]
+    r = None
+    if float(d @ w) < 0.0 and float(np.hypot(w[0], w[1])) > 1e-6:
+        r = np.zeros(n)
+        r[0], r[1] = -w[1], w[0]
+    if r is None:
+        r = d
+    axis = int(np.argmax(np.abs(r) + 1e-12 * np.arange(n)[::-1]))
+    sign = 1 if r[axis] >= 0 else -1
+    return axis, sign * flip
+
+
+def side_index(axis: int, sign: int) -> int:
+    """Column order of the 2 n side binaries: s = 2 axis + (0 for +, 1 for -)."""
+    return 2 * axis + (0 if sign > 0 else 1)
+
+
+def validate_input(params: LocalProblemParams, inp: LocalInput) -> dict:
+    """Shapes and finiteness of ``inp``; returns float arrays. Raises ValueError."""
+    n = params.n_axes
+    N = params.horizon
+
+    def arr(name: str, shape: tuple) -> np.ndarray:
+        a = np.asarray(getattr(inp, name), dtype=float)
+        if a.shape != shape:
+            raise ValueError(f"LocalInput.{name}: expected shape {shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"LocalInput.{name}: non-finite values")
+        return a
+
+    xn = np.asarray(inp.x_neighbours, dtype=float)
+    if xn.ndim != 2:
+        xn = xn.reshape(-1, 2 * n)
+    k = xn.shape[0]
+    obs = np.asarray(inp.obstacles, dtype=float)
+    if obs.size == 0:
+        obs = obs.reshape(0, 2, n)
+    o = obs.shape[0]
+    out = {
+        "x_self": arr("x_self", (2 * n,)),
+        "x_neighbours": arr("x_neighbours", (k, 2 * n)),
+        "r_e": arr("neighbour_r_e", (k, 2 * n)),
+        "slot_self": arr("slot_self_m", (n,)),
+        "slot_nb": arr("slot_neighbours_m", (k, n)),
+        "ref": arr("reference_m", (N + 1, n)),
+        "vref": arr("reference_velocity_m_s", (n,)),
+        "obstacles": obs,
+    }
+    if obs.shape != (o, 2, n) or not np.all(np.isfinite(obs)):
+        raise ValueError(f"LocalInput.obstacles: expected finite (o, 2, {n}), got {obs.shape}")
+    if np.any(obs[:, 0] > obs[:, 1]):
+        raise ValueError("LocalInput.obstacles: min > max")
+    em = np.asarray(inp.neighbour_emergency, dtype=bool).reshape(-1)
+    if em.shape != (k,):
+        raise ValueError(f"LocalInput.neighbour_emergency: expected shape ({k},), got {em.shape}")
+    out["emergency"] = em
+    ids = tuple(int(i) for i in inp.neighbour_ids)
+    if len(ids) != k or len(set(ids) | {int(inp.self_id)}) != k + 1:
+        raise ValueError("LocalInput.neighbour_ids: need k distinct ids, none equal to self_id")
+    out["ids"] = (int(inp.self_id),) + ids
+    return out
+
+
+# ------------------------------------------------------------------------------ the structure
+
+
+class _Structure:
+    """Columns and rows of P_i(t) for (N, k neighbours, o obstacles, n axes): built once."""
+
+    def __init__(self, params: LocalProblemParams, n_nb: int, n_obs: int):
+        p = params
+        self.p = p
+        n, N = p.n_axes, p.horizon
+        nx, nu = 2 * n, n
+        nv = n_nb + 1
+        self.n, self.N, self.nv, self.n_nb, self.n_obs = n, N, nv, n_nb, n_obs
+        ns = 2 * n
+        self.ns = ns
+        cost: list[float] = []
+        integ: list[int] = []
+        self._ncol = 0
+
+        def cols(shape: tuple, c: float = 0.0, integer: bool = False) -> np.ndarray:
+            size = int(np.prod(shape))
+            idx = np.arange(self._ncol, self._ncol + size).reshape(shape)
+            self._ncol += size
+            cost.extend([c] * size)
+            integ.extend([1 if integer else 0] * size)
+            return idx
+
+        self.X = cols((nv, N + 1, nx))
+        self.U = cols((nv, N, nu))
+        self.pairs = [(0, j) for j in range(1, nv)] + [
+            (q, r) for q in range(1, nv) for r in range(q + 1, nv)
+        ]
+        npair = len(self.pairs)
+        self.EPS = cols((npair, N), c=p.rho)
+        self.BP = cols((npair, N, ns), integer=True)
+        self.BO = cols((nv, n_obs, N, ns), integer=True)
+
+        rows_i: list[int] = []
+        rows_j: list[int] = []
+        rows_v: list[float] = []
+        self._nrow = 0
+
+        def new_rows(shape: tuple) -> np.ndarray:
+            size = int(np.prod(shape))
+            idx = np.arange(self._nrow, self._nrow + size).reshape(shape)
+            self._nrow += size
+            return idx
+
+        def put(r: int, c: int, v: float) -> None:
+            rows_i.append(int(r))
+            rows_j.append(int(c))
+            rows_v.append(float(v))
+
+        A, B = p.model.A, p.model.B
+        # (16e) dynamics: x_{k+1} - A x_k - B u_k = 0
+        self.R_dyn = new_rows((nv, N, nx))
+        for v in range(nv):
+            for k in range(N):
+                for r in range(nx):
+                    row = self.R_dyn[v, k, r]
+                    put(row, self.X[v, k + 1, r], 1.0)
+                    for c in range(nx):
+                        if A[r, c] != 0.0:
+                            put(row, self.X[v, k, c], -A[r, c])
+                    for c in range(nu):
+                        if B[r, c] != 0.0:
+                            put(row, self.U[v, k, c], -B[r, c])
+        # (16c)(16d) Xi_v: H v_k <= h, k = 0..N
+        H = p.xi_v_H
+        self.R_xi = new_rows((nv, N + 1, H.shape[0]))
+        for v in range(nv):
+            for k in range(N + 1):
+                for r in range(H.shape[0]):
+                    for a in range(n):
+                        if H[r, a] != 0.0:
+                            put(self.R_xi[v, k, r], self.X[v, k, n + a], H[r, a])
+
+        # 1-norm terms: t >= lin - target, t >= target - lin:
+        #   row_plus:  t - lin >= -target ;  row_minus: t + lin >= target
+        abs_terms: list[tuple[list[tuple[int, float]], float]] = []  # (lin, weight)
+        self.abs_kind: list[tuple] = []  # ('ff'|'fk'|'vel'|'u', ...) to compute targets
+
+        def add_abs(lin: list[tuple[int, float]], w: float, kind: tuple) -> None:
+            abs_terms.append((lin, w))
+            self.abs_kind.append(kind)
+
+        for v in range(nv):
+            for k in range(1, N + 1):
+                w = p.w_terminal if k == N else p.w_formation_flying
+                if w > 0:
+                    for a in range(n):
+                        add_abs([(self.X[v, k, a], 1.0)], w, ("ff", v, k, a))
+        if p.w_formation_keeping > 0:
+            for j in range(1, nv):
+                for k in range(1, N + 1):
+                    for a in range(n):
+                        lin = [(self.X[0, k, a], 1.0), (self.X[j, k, a], -1.0)]
+                        add_abs(lin, p.w_formation_keeping, ("fk", j, k, a))
+        if p.w_velocity_tracking > 0:
+            for v in range(nv):
+                for k in range(1, N + 1):
+                    for a in range(n):
+                        add_abs([(self.X[v, k, n + a], 1.0)], p.w_velocity_tracking, ("vel", a))
+        if p.w_input > 0:
+            for v in range(nv):
+                for k in range(N):
+                    for a in range(nu):
+                        add_abs([(self.U[v, k, a], 1.0)], p.w_input, ("u",))
+        nabs = len(abs_terms)
+        self.T = cols((nabs,))
+        for t_i, (_, w) in enumerate(abs_terms):
+            cost[self.T[t_i]] = w
+        self.R_abs = new_rows((nabs, 2))
+        for t_i, (lin, _) in enumerate(abs_terms):
+            rp, rm = self.R_abs[t_i]
+            put(rp, self.T[t_i], 1.0)
+            put(rm, self.T[t_i], 1.0)
+            for c, val in lin:
+                put(rp, c, -val)
+                put(rm, c, val)
+
+        # (16a)(16b) with (19)-(21): sigma (p_v - p_w)_a + d_safe eps - M b >= L
+        self.R_pair = new_rows((npair, N, ns))
+        self.R_pair_sum = new_rows((npair, N))
+        for pi, (v, w) in enumerate(self.pairs):
+            for k in range(N):
+                for s in range(ns):
+                    a, sg = s // 2, (1.0 if s % 2 == 0 else -1.0)
+                    row = self.R_pair[pi, k, s]
+                    put(row, self.X[v, k + 1, a], sg)
+                    put(row, self.X[w, k + 1, a], -sg)
+                    put(row, self.EPS[pi, k], p.d_safe_m)
+                    put(row, self.BP[pi, k, s], -1.0)  # -M, set per solve
+                    put(self.R_pair_sum[pi, k], self.BP[pi, k, s], 1.0)
+        # obstacles: sigma p_a - M b >= L
+        self.R_obs = new_rows((nv, n_obs, N, ns))
+        self.R_obs_sum = new_rows((nv, n_obs, N))
+        for v in range(nv):
+            for o in range(n_obs):
+                for k in range(N):
+                    for s in range(ns):
+                        a, sg = s // 2, (1.0 if s % 2 == 0 else -1.0)
+                        row = self.R_obs[v, o, k, s]
+                        put(row, self.X[v, k + 1, a], sg)
+                        put(row, self.BO[v, o, k, s], -1.0)
+                        put(self.R_obs_sum[v, o, k], self.BO[v, o, k, s], 1.0)
+
+        self.ncol, self.nrow = self._ncol, self._nrow
+        self.cost = np.array(cost)
+        self.integrality = np.array(integ, dtype=np.int32)
+        self.A_rows = np.array(rows_i, dtype=np.int32)
+        self.A_cols = np.array(rows_j, dtype=np.int32)
+        self.A_vals = np.array(rows_v)
+        self.n_binaries = int(self.integrality.sum())
+        # per-solve data for the 1-norm targets, vectorised
+        kinds = self.abs_kind
+        self.abs_ff = np.array([(i,) + kd[1:] for i, kd in enumerate(kinds) if kd[0] == "ff"])
+        self.abs_fk = np.array([(i,) + kd[1:] for i, kd in enumerate(kinds) if kd[0] == "fk"])
+        self.abs_vel = np.array([(i, kd[1]) for i, kd in enumerate(kinds) if kd[0] == "vel"])
+
+
+# ------------------------------------------------------------------------------ per-solve data
+
+
+@dataclass
+class _Data:
+    col_lb: np.ndarray
+    col_ub: np.ndarray
+    row_lb: np.ndarray
+    row_ub: np.ndarray
+    coeff_rows: np.ndarray  # big-M rows of free binaries
+    coeff_cols: np.ndarray
+    coeff_vals: np.ndarray
+    cost: np.ndarray  # column costs (right-of-way changes the binary costs)
+    n_free: int
+    em_states: dict  # neighbour index -> (states, inputs)
+
+
+def _speed_boxes(params: LocalProblemParams, relax: bool) -> np.ndarray:
+    """Per-axis speed bound (n,) of a nominal vehicle for the reachable sets."""
+    n = params.n_axes
+    if relax:
+        return np.full(n, params.v_emergency_m_s)
+    vmax = np.full(n, params.v_nominal_m_s)
+    if params.xi_v_H.size == 0:
+        return vmax
+    return np.minimum(vmax, _xi_extents(params))
+
+
+_XI_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _xi_extents(params: LocalProblemParams) -> np.ndarray:
+    """Largest ``|v_a|`` over Xi_v per axis (n,), by LP, cached by (H, h)."""
+    key = (params.xi_v_H.tobytes(), params.xi_v_h.tobytes())
+    if key in _XI_CACHE:
+        return _XI_CACHE[key]
+    from scipy.optimize import linprog
+
+    n = params.n_axes
+    ext = np.empty(n)
+    for a in range(n):
+        best = 0.0
+        for sg in (1.0, -1.0):
+            c = np.zeros(n)
+            c[a] = -sg
+            res = linprog(c, A_ub=params.xi_v_H, b_ub=params.xi_v_h, bounds=[(None, None)] * n)
+            val = -res.fun if res.status == 0 else math.inf
+            best = max(best, val)
+        ext[a] = best
+    _XI_CACHE[key] = ext
+    return ext
+
+
+def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool) -> _Data:
+    """Bounds, right-hand sides and big-M coefficients of one instance (see module doc)."""
+    p = params
+    n, N, nv = st.n, st.N, st.nv
+    ns = st.ns
+    em = np.concatenate([[False], d["emergency"]])
+    X0 = np.vstack([d["x_self"][None], d["x_neighbours"]])
+    col_lb = np.full(st.ncol, -_INF)
+    col_ub = np.full(st.ncol, _INF)
+    row_lb = np.full(st.nrow, -_INF)
+    row_ub = np.full(st.nrow, _INF)
+    cost = st.cost.copy()
+
+    vbox = _speed_boxes(p, relax)
+    # nominal boxes (2) and (16e)
+    col_lb[st.U] = -p.a_nominal_m_s2
+    col_ub[st.U] = p.a_nominal_m_s2
+    col_lb[st.X[:, 1:, n:]] = -vbox
+    col_ub[st.X[:, 1:, n:]] = vbox
+    col_lb[st.X[:, 0]] = X0
+    col_ub[st.X[:, 0]] = X0
+    em_states = {}
+    traj_lo = np.empty((nv, N + 1, n))
+    traj_hi = np.empty((nv, N + 1, n))
+    nom = np.flatnonzero(~em)
+    lo, hi = reachable_intervals(X0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None])
+    traj_lo[nom], traj_hi[nom] = lo, hi
+    for v in np.flatnonzero(em):
+        xs, us = emergency_rollout(p.model, p.K_emergency, X0[v], d["r_e"][v - 1], N)
+        em_states[int(v)] = (xs, us)
+        col_lb[st.X[v]] = xs
+        col_ub[st.X[v]] = xs
+        col_lb[st.U[v]] = us
+        col_ub[st.U[v]] = us
+        traj_lo[v] = xs[:, :n]
+        traj_hi[v] = xs[:, :n]
+    # dynamics rows = 0
+    row_lb[st.R_dyn] = 0.0
+    row_ub[st.R_dyn] = 0.0
+    # Xi_v (16c)(16d) for nominal vehicles, unless relaxed (V-A)
+    if not relax:
+        row_ub[st.R_xi[nom]] = p.xi_v_h
+    # 1-norm targets
+    t = np.zeros(len(st.abs_kind))
+    slots = np.vstack([d["slot_self"][None], d["slot_nb"]])
+    if len(st.abs_ff):
+        i, v, k, a = st.abs_ff.T
+        t[i] = d["ref"][k, a] + slots[v, a]
+    if len(st.abs_fk):
+        i, j, k, a = st.abs_fk.T
+        t[i] = slots[0, a] - slots[j, a]
+    if len(st.abs_vel):
+        i, a = st.abs_vel.T
+        t[i] = d["vref"][a]
+    if len(t):
+        row_lb[st.R_abs[:, 0]] = -t
+        row_lb[st.R_abs[:, 1]] = t
+
+    # binaries default [0, 1]; eps [0, 1]
+    col_lb[st.EPS] = 0.0
+    col_ub[st.EPS] = 1.0
+    col_lb[st.BP] = 0.0
+    col_ub[st.BP] = 1.0
+    col_lb[st.BO] = 0.0
+    col_ub[st.BO] = 1.0
+    sides_a = np.arange(ns) // 2
+    sides_sg = np.where(np.arange(ns) % 2 == 0, 1.0, -1.0)
+    c_pair = 2 * p.zone_half_width_m + p.d_safe_m
+    hard_pair = 2 * p.zone_half_width_m
+    rows_c: list[np.ndarray] = []
+    cols_c: list[np.ndarray] = []
+    vals_c: list[np.ndarray] = []
+    n_free = 0
+    ids = d["ids"]
+    # global bounds for the textbook constant-M variant
+    glo = traj_lo.min(axis=(0, 1))
+    ghi = traj_hi.max(axis=(0, 1))
+
+    def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None):
+        """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
+        nonlocal n_free
+        if not p.reachable_big_m:
+            span = (ghi - glo)[sides_a]
+            Lc = -np.broadcast_to(span, L.shape) - 1.0
+            if eps_cols is None:  # obstacles: sigma p >= c, p within [glo, ghi]
+                Lc = np.where(sides_sg > 0, glo[sides_a], -ghi[sides_a]) - 1.0
+                Lc = np.broadcast_to(Lc, L.shape)
+            L_use = Lc
+        else:
+            L_use = L
+        impossible = U < c_impossible
+        guaranteed = L >= c_req
+        if not p.prune:
+            impossible = np.zeros_like(impossible)
+            guaranteed = np.zeros_like(guaranteed)
+        any_g = guaranteed.any(axis=2)
+        free = ~impossible & ~any_g[..., None]
+        # sum rows
+        if p.exactly_one_side:
+            row_lb[sum_rows] = 1.0
+            row_ub[sum_rows] = 1.0
+        else:
+            row_lb[sum_rows] = 1.0
+        # impossible sides: b = 0, row off
+        col_ub[bcols[impossible]] = 0.0
+        # guaranteed pair/steps: fix one guaranteed side to 1 (preferred if possible)
+        if any_g.any():
+            g_idx = np.argwhere(any_g)
+            for m_i, k in g_idx:
+                gs = np.flatnonzero(guaranteed[m_i, k])
+                pr = pref[m_i] if pref is not None else -1
+                s_fix = pr if pr in gs else gs[0]
+                col_lb[bcols[m_i, k]] = 0.0
+                col_ub[bcols[m_i, k]] = 0.0
+                col_lb[bcols[m_i, k, s_fix]] = 1.0
+                col_ub[bcols[m_i, k, s_fix]] = 1.0
+                if eps_cols is not None:
+                    col_ub[eps_cols[m_i, k]] = 0.0
+        # free sides: row active with M = c - L
+        M = c_req - L_use
+        row_lb[rows[free]] = L_use[free]
+        rows_c.append(rows[free])
+        cols_c.append(bcols[free])
+        vals_c.append(-M[free])
+        n_free += int(free.sum())
+
+    # pairs
+    npair = len(st.pairs)
+    if npair:
+        vv = np.array([v for v, _ in st.pairs])
+        ww = np.array([w for _, w in st.pairs])
+        both_em = em[vv] & em[ww]
+        # sigma (p_v - p_w)_a: lower = lo_v - hi_w (sigma +), lo_w - hi_v (sigma -)
+        Lp = np.where(
+            sides_sg > 0,
+            traj_lo[vv][:, 1:, sides_a] - traj_hi[ww][:, 1:, sides_a],
+            traj_lo[ww][:, 1:, sides_a] - traj_hi[vv][:, 1:, sides_a],
+        )
+        Up = np.where(
+            sides_sg > 0,
+            traj_hi[vv][:, 1:, sides_a] - traj_lo[ww][:, 1:, sides_a],
+            traj_hi[ww][:, 1:, sides_a] - traj_lo[vv][:, 1:, sides_a],
+        )
+        pref = None
+        if p.right_of_way:
+            pref = np.empty(npair, dtype=int)
+            for pi, (v, w) in enumerate(st.pairs):
+                a, sg = right_of_way_side(ids[v], X0[v], ids[w], X0[w], n)
+                pref[pi] = side_index(a, sg)
+                others = np.delete(np.arange(ns), pref[pi])
+                cost[st.BP[pi][:, others]] = p.w_right_of_way
+        act = np.flatnonzero(~both_em)
+        if len(act):
+            place(
+                Lp[act],
+                Up[act],
+                c_pair,
+                hard_pair,
+                st.R_pair[act],
+                st.BP[act],
+                st.R_pair_sum[act],
+                None if pref is None else pref[act],
+                st.EPS[act],
+            )
+        off = np.flatnonzero(both_em)
+        if len(off):  # two emergency neighbours: nothing to decide
+            col_ub[st.BP[off]] = 0.0
+            col_ub[st.EPS[off]] = 0.0
+            cost[st.BP[off]] = 0.0
+    # obstacles, nominal vehicles only
+    if st.n_obs:
+        obs = d["obstacles"]
+        m = p.obstacle_margin_m
+        # sigma p_a >= c_s with c_+ = max_a + m, c_- = -min_a + m
+        c_obs = np.where(sides_sg > 0, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
+        for v in range(nv):
+            if em[v]:
+                col_ub[st.BO[v]] = 0.0
+                continue
+            lo_v = traj_lo[v, 1:][:, sides_a]  # (N, ns)
+            hi_v = traj_hi[v, 1:][:, sides_a]
+            Lv = np.where(sides_sg > 0, lo_v, -hi_v)[None]  # (1, N, ns)
+            Uv = np.where(sides_sg > 0, hi_v, -lo_v)[None]
+            for o in range(st.n_obs):
+                cc = c_obs[o][None, None, :]
+                place(
+                    Lv,
+                    Uv,
+                    cc,
+                    cc,
+                    st.R_obs[v, o][None],
+                    st.BO[v, o][None],
+                    st.R_obs_sum[v, o][None],
+                    None,
+                    None,
+                )
+    coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
+    coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
+    coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)
+    return _Data(
+        col_lb, col_ub, row_lb, row_ub, coeff_rows, coeff_cols, coeff_vals, cost, n_free, em_states
+    )
+
+
+# ------------------------------------------------------------------------------ the solver
+
+
+_STATUS_NAMES = {
+    highspy.HighsModelStatus.kOptimal: SolveStatus.OPTIMAL,
+    highspy.HighsModelStatus.kInfeasible: SolveStatus.INFEASIBLE,
+    highspy.HighsModelStatus.kUnboundedOrInfeasible: SolveStatus.INFEASIBLE,
+}
+
+
+class LocalProblem:
+    """P_i(t) for one structure (N, n_neighbours, n_obstacles, n_axes) as one HiGHS model.
+
+    The model is built once in ``__init__`` (``n_builds`` counts it); :meth:`solve` only changes
+    column bounds, row bounds, binary costs and big-M coefficients.
+    """
+
+    n_builds_total = 0  # class-wide counter (tests: structures are not rebuilt)
+
+    def __init__(self, params: LocalProblemParams, n_neighbours: int, n_obstacles: int):
+        self.params = params
+        self.n_neighbours = int(n_neighbours)
+        self.n_obstacles = int(n_obstacles)
+        self.st = _Structure(params, self.n_neighbours, self.n_obstacles)
+        self.h = highspy.Highs()
+        self._set_options()
+        self._pass_model()
+        self.n_builds = 1
+        self.n_solves = 0
+        LocalProblem.n_builds_total += 1
+        self._last_cost = self.st.cost.copy()
+
+    def _set_options(self) -> None:
+        h, p = self.h, self.params
+        h.setOptionValue("output_flag", False)
+        h.setOptionValue("threads", 1)
+        h.setOptionValue("mip_rel_gap", float(p.mip_rel_gap))
+        h.setOptionValue("presolve", "on" if p.presolve else "off")
+        tl = float(p.time_limit_s)
+        h.setOptionValue("time_limit", tl if math.isfinite(tl) and tl > 0 else _INF)
+
+    def _pass_model(self) -> None:
+        st = self.st
+        from scipy.sparse import csc_matrix
+
+        A = csc_matrix((st.A_vals, (st.A_rows, st.A_cols)), shape=(st.nrow, st.ncol))
+        A.sum_duplicates()
+        lb = np.zeros(st.ncol)
+        ub = np.ones(st.ncol)
+        rl = np.full(st.nrow, -_INF)
+        ru = np.full(st.nrow, _INF)
+        self.h.passModel(
+            st.ncol,
+            st.nrow,
+            A.nnz,
+            int(highspy.MatrixFormat.kColwise),
+            int(highspy.ObjSense.kMinimize),
+            0.0,
+            st.cost,
+            lb,
+            ub,
+            rl,
+            ru,
+            A.indptr.astype(np.int32),
+            A.indices.astype(np.int32),
+            A.data,
+            st.integrality,
+        )
+
+    # ---------------------------------------------------------------------------------- solve
+
+    def solve(self, inp: LocalInput, warm_start: LocalResult | None = None) -> LocalResult:
+        """Solve P_i(t) for ``inp``; see the module docstring for the formulation.
+
+        Raises
+        ------
+        ValueError
+            Malformed input (shapes, NaN/inf, wrong neighbour or obstacle count).
+        """
+        p, st = self.params, self.st
+        d = validate_input(p, inp)
+        if d["x_neighbours"].shape[0] != st.n_nb or d["obstacles"].shape[0] != st.n_obs:
+            raise ValueError(
+                f"structure is ({st.n_nb} neighbours, {st.n_obs} obstacles), input has "
+                f"({d['x_neighbours'].shape[0]}, {d['obstacles'].shape[0]})"
+            )
+        data = build_data(st, p, d, bool(inp.relax_xi_v))
+        h = self.h
+        idx_c = np.arange(st.ncol, dtype=np.int32)
+        idx_r = np.arange(st.nrow, dtype=np.int32)
+        try:
+            h.changeColsBounds(st.ncol, idx_c, data.col_lb, data.col_ub)
+            h.changeRowsBounds(st.nrow, idx_r, data.row_lb, data.row_ub)
+            changed = np.flatnonzero(data.cost != self._last_cost).astype(np.int32)
+            if len(changed):
+                h.changeColsCost(len(changed), changed, data.cost[changed])
+                self._last_cost = data.cost
+            for r, c, v in zip(
+                data.coeff_rows.tolist(),
+                data.coeff_cols.tolist(),
+                data.coeff_vals.tolist(),
+                strict=True,
+            ):
+                h.changeCoeff(r, c, v)
+            warm = False
+            if warm_start is not None and warm_start.feasible:
+                warm = self._set_warm_start(warm_start, d, data)
+            t_before = h.getRunTime()
+            h.run()
+            self._last_run_s = h.getRunTime() - t_before
+        except Exception as exc:  # noqa: BLE001 - solver trouble is a result, not a crash
+            log.warning("HiGHS failed: %s", exc)
+            return self._failed(SolveStatus.ERROR, data, str(exc))
+        finally:
+            self.n_solves += 1
+        return self._result(d, data, warm)
+
+    def _failed(self, status: SolveStatus, data: _Data, model_status: str) -> LocalResult:
+        stats = SolverStats(
+            status, 0.0, 0, math.inf, math.inf, self.st.n_binaries, data.n_free, False, model_status
+        )
+        return LocalResult(status, stats)
+
+    def _result(self, d: dict, data: _Data, warm: bool) -> LocalResult:
+        h, st = self.h, self.st
+        ms = h.getModelStatus()
+        info = h.getInfo()
+        has_sol = int(info.primal_solution_status) == 2
+        if ms == highspy.HighsModelStatus.kOptimal and has_sol:
+            status = SolveStatus.OPTIMAL
+        elif ms in _STATUS_NAMES and _STATUS_NAMES[ms] is SolveStatus.INFEASIBLE:
+            status = SolveStatus.INFEASIBLE
+        elif ms in (
+            highspy.HighsModelStatus.kTimeLimit,
+            highspy.HighsModelStatus.kIterationLimit,
+            highspy.HighsModelStatus.kSolutionLimit,
+            highspy.HighsModelStatus.kInterrupt,
+            highspy.HighsModelStatus.kObjectiveBound,
+            highspy.HighsModelStatus.kObjectiveTarget,
+        ):
+            status = SolveStatus.FEASIBLE if has_sol else SolveStatus.TIMEOUT
+        else:
+            status = SolveStatus.ERROR
+        gap = float(info.mip_gap) if has_sol else math.inf
+        obj = float(info.objective_function_value) if has_sol else math.inf
+        stats = SolverStats(
+            status=status,
+            solve_time_s=float(self._last_run_s),
+            nodes=int(info.mip_node_count),
+            mip_gap=gap,
+            objective=obj,
+            n_binaries=st.n_binaries,
+            n_binaries_free=data.n_free,
+            warm_started=warm,
+            model_status=h.modelStatusToString(ms),
+        )
+        if status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
+            return LocalResult(status, stats)
+        x = np.asarray(h.getSolution().col_value)
+        X = x[st.X]
+        U = x[st.U]
+        for v, (xs, us) in data.em_states.items():  # exact values of the fixed rollouts
+            X[v], U[v] = xs, us
+        return LocalResult(
+            status=status,
+            stats=stats,
+            u0=U[0, 0].copy(),
+            states_self=X[0].copy(),
+            inputs_self=U[0].copy(),
+            states_neighbours=X[1:].copy(),
+            inputs_neighbours=U[1:].copy(),
+            slacks=x[st.EPS].copy(),
+            binaries_pairs=np.round(x[st.BP]).astype(np.int8),
+        )
+
+    def _set_warm_start(self, prev: LocalResult, d: dict, data: _Data) -> bool:
+        """Offer the shifted previous plan as a MIP start (binaries only, HiGHS completes it).
+
+        The inputs of the previous plan shifted by one step (the last repeated) are rolled out
+        from the measured states; each free pair/obstacle binary takes the side with the largest
+        margin on that rollout. HiGHS checks the start; the optimum never depends on it.
+        """
+        st, p = self.st, self.params
+        n, N = st.n, st.N
+        if prev.inputs_self is None or prev.inputs_neighbours is None:
+            return False
+        if prev.inputs_neighbours.shape[0] != st.n_nb:
+            return False
+        U_prev = np.concatenate([prev.inputs_self[None], prev.inputs_neighbours])
+        U_sh = np.concatenate([U_prev[:, 1:], U_prev[:, -1:]], axis=1)
+        U_sh = np.clip(U_sh, -p.a_nominal_m_s2, p.a_nominal_m_s2)
+        X0 = np.vstack([d["x_self"][None], d["x_neighbours"]])
+        P = np.empty((st.nv, N + 1, n))
+        for v in range(st.nv):
+            if v in data.em_states:
+                P[v] = data.em_states[v][0][:, :n]
+            else:
+                P[v] = p.model.rollout(X0[v], U_sh[v])[:, :n]
+        idx: list[np.ndarray] = []
+        val: list[np.ndarray] = []
+        sides_a = np.arange(st.ns) // 2
+        sides_sg = np.where(np.arange(st.ns) % 2 == 0, 1.0, -1.0)
+        lb, ub = data.col_lb, data.col_ub
+        for pi, (v, w) in enumerate(st.pairs):
+            marg = sides_sg * (P[v, 1:][:, sides_a] - P[w, 1:][:, sides_a])  # (N, ns)
+            cols = st.BP[pi]
+            b = np.zeros_like(marg)
+            marg = np.where(ub[cols] > 0.5, marg, -np.inf)
+            b[np.arange(N), np.argmax(marg, axis=1)] = 1.0
+            b = np.clip(b, lb[cols], ub[cols])
+            idx.append(cols.ravel())
+            val.append(b.ravel())
+        if st.n_obs:
+            obs = d["obstacles"]
+            m = p.obstacle_margin_m
+            c_obs = np.where(sides_sg > 0, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)
+            for v in range(st.nv):
+                for o in range(st.n_obs):
+                    cols = st.BO[v, o]
+                    marg = sides_sg * P[v, 1:][:, sides_a] - c_obs[o]
+                    marg = np.where(ub[cols] > 0.5, marg, -np.inf)
+                    b = np.zeros_like(marg)
+                    b[np.arange(N), np.argmax(marg, axis=1)] = 1.0
+                    b = np.clip(b, lb[cols], ub[cols])
+                    idx.append(cols.ravel())
+                    val.append(b.ravel())
+        if not idx:
+            return False
+        ii = np.concatenate(idx).astype(np.int32)
+        vv = np.concatenate(val)
+        status = self.h.setSolution(len(ii), ii, vv)
+        return status != highspy.HighsStatus.kError
+
+
+class LocalProblemCache:
+    """One :class:`LocalProblem` per structure key ``(n_neighbours, n_obstacles)``."""
+
+    def __init__(self, params: LocalProblemParams):
+        self.params = params
+        self._problems: dict[tuple[int, int], LocalProblem] = {}
+
+    def get(self, n_neighbours: int, n_obstacles: int) -> LocalProblem:
+        key = (int(n_neighbours), int(n_obstacles))
+        prob = self._problems.get(key)
+        if prob is None:
+            prob = LocalProblem(self.params, *key)
+            self._problems[key] = prob
+        return prob
+
+    def solve(self, inp: LocalInput, warm_start: LocalResult | None = None) -> LocalResult:
+        """Validate shapes, pick the structure, solve. Raises ValueError on malformed input."""
+        n = self.params.n_axes
+        xn = np.asarray(inp.x_neighbours, dtype=float)
+        obs = np.asarray(inp.obstacles, dtype=float)
+        k = xn.shape[0] if xn.ndim == 2 else (0 if xn.size == 0 else -1)
+        o = obs.shape[0] if obs.ndim == 3 else (0 if obs.size == 0 else -1)
+        if k < 0 or o < 0 or (xn.ndim == 2 and xn.shape[1] != 2 * n):
+            raise ValueError(f"x_neighbours must be (k, {2 * n}), obstacles (o, 2, {n})")
+        ws = warm_start
+        if ws is not None and (ws.states_neighbours is None or ws.states_neighbours.shape[0] != k):
+            ws = None
+        return self.get(k, o).solve(inp, ws)
+
+    def __len__(self) -> int:
+        return len(self._problems)

@@ -1,0 +1,141 @@
+"""Reference formulation of P_i(t), (16) with (19)-(22), in cvxpy: tests and benchmarks only.
+
+Never imported by the flight path (it imports cvxpy). The same problem as
+:mod:`companion.local_problem`, written independently and rebuilt on every call: no pruning, no
+reachable-set big-M (one generous constant M per family from a crude bound on every position),
+every binary free. It shares only the right-of-way rule and the emergency rollout definition.
+"""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+
+from companion.local_problem import (
+    LocalInput,
+    LocalProblemParams,
+    SolveStatus,
+    right_of_way_side,
+    side_index,
+    validate_input,
+)
+
+__all__ = ["solve_reference"]
+
+
+def solve_reference(
+    params: LocalProblemParams, inp: LocalInput, mip_rel_gap: float = 0.0
+) -> tuple[SolveStatus, float, np.ndarray | None]:
+    """Solve P_i(t) with cvxpy (HiGHS MILP). Returns (status, objective, u0 (n,) or None)."""
+    p = params
+    d = validate_input(p, inp)
+    n, N = p.n_axes, p.horizon
+    A, B, K = p.model.A, p.model.B, p.K_emergency
+    k_nb = d["x_neighbours"].shape[0]
+    nv = k_nb + 1
+    X0 = [d["x_self"]] + list(d["x_neighbours"])
+    em = [False] + list(d["emergency"])
+    slots = [d["slot_self"]] + list(d["slot_nb"])
+    ids = d["ids"]
+    vbox = p.v_emergency_m_s if inp.relax_xi_v else p.v_nominal_m_s
+
+    cons = []
+    X, U = [], []
+    for v in range(nv):
+        if em[v]:
+            xs = np.empty((N + 1, 2 * n))
+            us = np.empty((N, n))
+            xs[0] = X0[v]
+            r_e = d["r_e"][v - 1]
+            for k in range(N):
+                us[k] = -K @ (xs[k] - r_e)
+                xs[k + 1] = A @ xs[k] + B @ us[k]
+            X.append(cp.Constant(xs))
+            U.append(cp.Constant(us))
+            continue
+        x = cp.Variable((N + 1, 2 * n))
+        u = cp.Variable((N, n))
+        X.append(x)
+        U.append(u)
+        cons.append(x[0] == X0[v])  # (16e)
+        for k in range(N):
+            cons.append(x[k + 1] == A @ x[k] + B @ u[k])
+        cons += [cp.abs(u) <= p.a_nominal_m_s2]  # (2)
+        cons += [cp.abs(x[1:, n:]) <= vbox]  # (2) / (3) when relaxed
+        if not inp.relax_xi_v:
+            cons += [x[:, n:] @ p.xi_v_H.T <= p.xi_v_h[None, :]]  # (16c)(16d), k = 0..N
+
+    # crude bound on every position over the horizon -> one constant big-M per family
+    span = (
+        max(np.max(np.abs(x[:n])) for x in X0)
+        + N * p.model.period_s * (max(p.v_emergency_m_s, max(np.max(np.abs(x[n:])) for x in X0)))
+        + 10.0
+    )
+    obs = d["obstacles"]
+    if obs.size:
+        span = max(span, float(np.max(np.abs(obs))) + 10.0)
+    c_pair = 2 * p.zone_half_width_m + p.d_safe_m
+    M_pair = c_pair + 2 * span
+    M_obs = p.obstacle_margin_m + 2 * span
+
+    obj = 0
+    pairs = [(0, j) for j in range(1, nv)] + [
+        (q, r) for q in range(1, nv) for r in range(q + 1, nv)
+    ]
+    for v, w in pairs:
+        if em[v] and em[w]:
+            continue
+        eps = cp.Variable(N)
+        b = cp.Variable((N, 2 * n), boolean=True)
+        cons += [eps >= 0, eps <= 1]  # (20)(21)
+        cons += [cp.sum(b, axis=1) >= 1]
+        for k in range(1, N + 1):
+            for a in range(n):
+                dpos = X[v][k, a] - X[w][k, a]
+                for s, sg in ((2 * a, 1.0), (2 * a + 1, -1.0)):
+                    # (19): 2hw + d_safe - sigma d <= d_safe eps   (when b = 1)
+                    cons.append(
+                        sg * dpos + p.d_safe_m * eps[k - 1] >= c_pair - M_pair * (1 - b[k - 1, s])
+                    )
+        obj = obj + p.rho * cp.sum(eps)  # (22)
+        if p.right_of_way:
+            a_p, s_p = right_of_way_side(ids[v], X0[v], ids[w], X0[w], n)
+            mask = np.ones(2 * n)
+            mask[side_index(a_p, s_p)] = 0.0
+            obj = obj + p.w_right_of_way * cp.sum(b @ mask)
+    for v in range(nv):
+        if em[v]:
+            continue
+        for o in range(obs.shape[0]):
+            b = cp.Variable((N, 2 * n), boolean=True)
+            cons += [cp.sum(b, axis=1) >= 1]
+            m = p.obstacle_margin_m
+            for k in range(1, N + 1):
+                for a in range(n):
+                    pa = X[v][k, a]
+                    cons.append(pa >= obs[o, 1, a] + m - M_obs * (1 - b[k - 1, 2 * a]))
+                    cons.append(pa <= obs[o, 0, a] - m + M_obs * (1 - b[k - 1, 2 * a + 1]))
+
+    ref = d["ref"]
+    for v in range(nv):
+        tgt = ref + slots[v][None, :]
+        obj = obj + p.w_formation_flying * cp.sum(cp.abs(X[v][1:N, :n] - tgt[1:N]))
+        obj = obj + p.w_terminal * cp.sum(cp.abs(X[v][N, :n] - tgt[N]))
+        obj = obj + p.w_input * cp.sum(cp.abs(U[v]))
+        if p.w_velocity_tracking > 0:
+            obj = obj + p.w_velocity_tracking * cp.sum(cp.abs(X[v][1:, n:] - d["vref"][None]))
+    for j in range(1, nv):
+        rel = X[0][1:, :n] - X[j][1:, :n] - (slots[0] - slots[j])[None, :]
+        obj = obj + p.w_formation_keeping * cp.sum(cp.abs(rel))
+
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        prob.solve(solver=cp.HIGHS, mip_rel_gap=mip_rel_gap, threads=1)
+    except cp.error.SolverError:
+        return SolveStatus.ERROR, float("inf"), None
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        return SolveStatus.INFEASIBLE, float("inf"), None
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        return SolveStatus.ERROR, float("inf"), None
+    u0 = np.asarray(U[0].value)[0].copy()
+    return SolveStatus.OPTIMAL, float(prob.value), u0
