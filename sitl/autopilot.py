@@ -1,0 +1,937 @@
+"""MAVLink-facing autopilot emulation, one per vehicle, flavour "px4" or "ardupilot".
+
+What it does is what ../shared/MAVLINK_NOTES.md records of the real stacks (sections 1-4):
+HEARTBEAT from compid 1 with the live custom mode, COMMAND_LONG/COMMAND_INT with a COMMAND_ACK for
+every command addressed to it, arming checks, take-off and landing, OFFBOARD (PX4) / GUIDED
+(ArduPilot) with SET_POSITION_TARGET_LOCAL_NED honouring type_mask and frame, the setpoint
+time-out failsafes (PX4: leave OFFBOARD after COM_OF_LOSS_T and hold; ArduPilot: keep the last
+target for GUID_TIMEOUT, then brake and hold, still in GUIDED), telemetry streams at PX4-onboard
+or ArduPilot-like default rates with SET_MESSAGE_INTERVAL / REQUEST_DATA_STREAM, the parameter
+protocol for a small table, and an empty mission. Bad input is counted and logged, never raised.
+
+The autopilot owns no socket and no clock: the world gives it received bytes, the simulated time
+``now`` [s since boot] and a ``send(bytes)`` callable.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import struct
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import numpy as np  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from mavlink_bridge.geo import GeoOrigin  # noqa: E402
+
+from .vehicle import GRAVITY_M_S2, Fleet  # noqa: E402
+
+__all__ = ["Autopilot", "Counters", "PX4", "ARDUPILOT", "FLAVOURS", "px4_mode", "APM_MODES"]
+
+log = logging.getLogger(__name__)
+
+PX4 = "px4"
+ARDUPILOT = "ardupilot"
+FLAVOURS = (PX4, ARDUPILOT)
+
+
+def px4_mode(main: int, sub: int = 0) -> int:
+    """PX4 custom_mode = main << 16 | sub << 24 (MAVLINK_NOTES section 0)."""
+    return (main << 16) | (sub << 24)
+
+
+PX4_MODES = {
+    "manual": px4_mode(1),
+    "altctl": px4_mode(2),
+    "posctl": px4_mode(3),
+    "ready": px4_mode(4, 1),
+    "takeoff": px4_mode(4, 2),
+    "hold": px4_mode(4, 3),  # AUTO.LOITER, MAVSDK "Hold"
+    "land": px4_mode(4, 6),
+    "offboard": px4_mode(6),
+    "stabilized": px4_mode(7),
+}
+APM_MODES = {"stabilize": 0, "althold": 2, "guided": 4, "loiter": 5, "land": 9, "brake": 17}
+_APM_ARMABLE = {"stabilize", "althold", "guided", "loiter"}
+
+# MAVLink constants used below
+R_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+R_TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+R_DENIED = mavlink.MAV_RESULT_DENIED
+R_UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+R_FAILED = mavlink.MAV_RESULT_FAILED
+
+SENSORS_ALL = 0x3FFFFFFF  # every sensor bit incl. MAV_SYS_STATUS_PREARM_CHECK 0x10000000
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+)
+
+# message ids of the streams
+HEARTBEAT, SYS_STATUS, ATTITUDE = 0, 1, 30
+LOCAL_POSITION_NED, GLOBAL_POSITION_INT = 32, 33
+GPS_GLOBAL_ORIGIN, POSITION_TARGET_LOCAL_NED = 49, 85
+AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
+
+# default stream rates [Hz] (PX4: onboard link, MAVLINK_NOTES section 1; ArduPilot: SRn-like)
+DEFAULT_RATES_HZ = {
+    PX4: {
+        HEARTBEAT: 1.0,
+        ATTITUDE: 100.0,
+        GLOBAL_POSITION_INT: 50.0,
+        LOCAL_POSITION_NED: 30.0,
+        EXTENDED_SYS_STATE: 5.0,
+        SYS_STATUS: 5.0,
+        POSITION_TARGET_LOCAL_NED: 10.0,
+        HOME_POSITION: 0.5,
+    },
+    ARDUPILOT: {
+        HEARTBEAT: 1.0,
+        ATTITUDE: 10.0,
+        GLOBAL_POSITION_INT: 10.0,
+        LOCAL_POSITION_NED: 10.0,
+        EXTENDED_SYS_STATE: 2.0,
+        SYS_STATUS: 2.0,
+        POSITION_TARGET_LOCAL_NED: 4.0,
+    },
+}
+# ArduPilot REQUEST_DATA_STREAM groups (GCS_MAVLink_Copter.cpp STREAM_*_msgs, the ones we have)
+APM_STREAM_GROUPS = {
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
+        SYS_STATUS,
+        EXTENDED_SYS_STATE,
+        POSITION_TARGET_LOCAL_NED,
+    ),
+    mavlink.MAV_DATA_STREAM_POSITION: (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (ATTITUDE,),
+}
+
+# parameters: name -> (value, is_int); live values are read by the autopilot
+_PARAMS = {
+    PX4: {
+        "COM_OF_LOSS_T": (1.0, False),
+        "COM_OBL_RC_ACT": (0, True),
+        "COM_DISARM_PRFLT": (10.0, False),
+        "COM_DISARM_LAND": (2.0, False),
+        "MIS_TAKEOFF_ALT": (2.5, False),
+        "MPC_TKO_SPEED": (1.5, False),
+        "MAV_SYS_ID": (1, True),
+        "MAV_FWDEXTSP": (1, True),
+        "NAV_DLL_ACT": (0, True),
+    },
+    ARDUPILOT: {
+        "GUID_TIMEOUT": (3.0, False),
+        "DISARM_DELAY": (10, True),
+        "SYSID_THISMAV": (1, True),
+        "ANGLE_MAX": (3000, True),
+        "FRAME_CLASS": (1, True),
+        "PILOT_TKOFF_ALT": (0.0, False),
+    },
+}
+
+# setpoint validity ranges
+MAX_ABS_POS_M = 1.0e5
+MAX_ABS_VEL_M_S = 100.0
+MAX_ABS_ACC_M_S2 = 50.0
+OFFBOARD_STREAM_MAX_AGE_S = 0.5  # "a setpoint stream at >= 2 Hz" (PX4 offboard proof of life)
+
+_IGN_POS = 0x7
+_IGN_VEL = 0x38
+_IGN_ACC = 0x1C0
+_FORCE_SET = 0x200
+
+
+@dataclass
+class Counters:
+    """What the autopilot saw; tests and the status file read these."""
+
+    rx_ok: int = 0
+    rx_bad: int = 0
+    rx_not_for_us: int = 0
+    commands: int = 0
+    commands_unknown: int = 0
+    setpoints_ok: int = 0
+    setpoints_rejected: int = 0
+    setpoints_ignored: int = 0
+    failsafes: int = 0
+    tx: int = 0
+    reject_reasons: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def _param_id(name: str) -> bytes:
+    return name.encode()[:16]
+
+
+class Autopilot:
+    """One emulated autopilot for vehicle ``index`` of ``fleet``.
+
+    Parameters
+    ----------
+    flavour : "px4" or "ardupilot".
+    sysid : MAVLink system id (the config vehicle id).
+    index : row of the vehicle in ``fleet``.
+    fleet : the shared physics.
+    origin : geodetic origin of this vehicle's local NED frame (its take-off point).
+    send : called with each encoded outgoing frame (bytes).
+    """
+
+    def __init__(
+        self,
+        flavour: str,
+        sysid: int,
+        index: int,
+        fleet: Fleet,
+        origin: GeoOrigin,
+        send: Callable[[bytes], None],
+    ):
+        if flavour not in FLAVOURS:
+            raise ValueError(f"flavour must be one of {FLAVOURS}, got {flavour!r}")
+        self.flavour = flavour
+        self.px4 = flavour == PX4
+        self.sysid = int(sysid)
+        self.compid = mavlink.MAV_COMP_ID_AUTOPILOT1
+        self.i = index
+        self.fleet = fleet
+        self.origin = origin
+        self._send_bytes = send
+        self.tx = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=self.compid)
+        self.rx = mavlink.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.counters = Counters()
+        self.params: dict[str, list] = {k: [v, isint] for k, (v, isint) in _PARAMS[flavour].items()}
+        self.params["MAV_SYS_ID" if self.px4 else "SYSID_THISMAV"][0] = self.sysid
+        self._param_names = list(self.params)
+        self.armed = False
+        self.mode = "hold" if self.px4 else "stabilize"
+        self.control = "idle"  # idle, hold, brake, setpoint, takeoff, land
+        self.failsafe = False
+        self.last_sp_time = -math.inf
+        self.last_sp: tuple | None = None  # (frame, mask, pos, vel, acc) in the local frame
+        self.active_target: tuple[int, int, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.guided_submode = "pos"
+        self.landed_since = 0.0
+        self.rates_hz = dict(DEFAULT_RATES_HZ[flavour])
+        self.next_due: dict[int, float] = {m: 0.0 for m in self.rates_hz}
+        self.now = 0.0
+        if not fleet.landed[index]:
+            # airborne start (launcher convenience): armed, holding the initial velocity
+            self.armed = True
+            fleet.motors_on[index] = True
+            self.control = "cruise"
+            if not self.px4:
+                self.mode = "guided"
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def custom_mode(self) -> int:
+        return PX4_MODES[self.mode] if self.px4 else APM_MODES[self.mode]
+
+    def param(self, name: str) -> float:
+        return float(self.params[name][0])
+
+    def _send(self, msg) -> None:
+        buf = msg.pack(self.tx)
+        self.tx.seq = (self.tx.seq + 1) % 256
+        self.counters.tx += 1
+        self._send_bytes(bytes(buf))
+
+    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self._send(self.tx.statustext_encode(severity, text.encode()[:50]))
+
+    def _reject(self, reason: str) -> None:
+        c = self.counters
+        c.setpoints_rejected += 1
+        c.reject_reasons[reason] = c.reject_reasons.get(reason, 0) + 1
+        if c.setpoints_rejected <= 20 or c.setpoints_rejected % 100 == 0:
+            log.warning(
+                "sysid %d: setpoint rejected: %s (total %d)",
+                self.sysid,
+                reason,
+                c.setpoints_rejected,
+            )
+
+    @property
+    def in_air(self) -> bool:
+        return not bool(self.fleet.landed[self.i])
+
+    # ------------------------------------------------------------------ input
+    def handle_datagram(self, data: bytes, now: float) -> list:
+        """Parse one received datagram and act on every message; returns the messages."""
+        self.now = now
+        c = self.counters
+        try:
+            msgs = self.rx.parse_buffer(data) or []
+        except Exception as e:  # pymavlink raises on some malformed input; never crash
+            log.warning("sysid %d: unparseable datagram (%s)", self.sysid, e)
+            msgs = []
+            c.rx_bad += 1
+        if self.rx.buf_len() > 0:  # a datagram that ends mid-frame: truncated
+            c.rx_bad += 1
+            log.warning(
+                "sysid %d: truncated frame (%d bytes left over)", self.sysid, self.rx.buf_len()
+            )
+            self.rx.buf = bytearray()
+            self.rx.buf_index = 0
+            self.rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                c.rx_bad += 1
+                if c.rx_bad <= 20 or c.rx_bad % 100 == 0:
+                    log.warning(
+                        "sysid %d: bad data: %s (total %d)",
+                        self.sysid,
+                        getattr(m, "reason", "?"),
+                        c.rx_bad,
+                    )
+                continue
+            c.rx_ok += 1
+            good.append(m)
+            try:
+                self._dispatch(m)
+            except Exception:  # a handler bug must not stop the vehicle
+                log.exception("sysid %d: error handling %s", self.sysid, m.get_type())
+        return good
+
+    def _for_us(self, m) -> bool:
+        ts = getattr(m, "target_system", 0)
+        tc = getattr(m, "target_component", 0)
+        ok = ts in (0, self.sysid) and tc in (0, self.compid)
+        if not ok:
+            self.counters.rx_not_for_us += 1
+        return ok
+
+    def _dispatch(self, m) -> None:
+        t = m.get_type()
+        if t == "SET_POSITION_TARGET_LOCAL_NED":
+            if self._for_us(m):
+                self._setpoint(m)
+        elif t == "COMMAND_LONG":
+            if self._for_us(m):
+                p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+                self._command(m.command, p, m, None)
+        elif t == "COMMAND_INT":
+            if self._for_us(m):
+                p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+                self._command(m.command, p, m, m.frame)
+        elif t == "SET_MODE":
+            if m.target_system in (0, self.sysid):
+                r = self._set_mode(m.base_mode, m.custom_mode)
+                if not self.px4:
+                    self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, r, m)
+            else:
+                self.counters.rx_not_for_us += 1
+        elif t == "PARAM_REQUEST_LIST":
+            if self._for_us(m):
+                for k in range(len(self._param_names)):
+                    self._param_value(k)
+        elif t == "PARAM_REQUEST_READ":
+            if self._for_us(m):
+                name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+                if m.param_index >= 0 and m.param_index < len(self._param_names):
+                    self._param_value(m.param_index)
+                elif name in self.params:
+                    self._param_value(self._param_names.index(name))
+        elif t == "PARAM_SET":
+            if self._for_us(m):
+                self._param_set(m)
+        elif t == "REQUEST_DATA_STREAM":
+            if self._for_us(m) and not self.px4:
+                self._request_data_stream(m.req_stream_id, m.req_message_rate, m.start_stop)
+        elif t == "MISSION_REQUEST_LIST":
+            if self._for_us(m):
+                self._send(
+                    self.tx.mission_count_encode(
+                        m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0)
+                    )
+                )
+        elif t == "TIMESYNC":
+            if m.tc1 == 0:
+                self._send(self.tx.timesync_encode(int(self.now * 1e9), m.ts1))
+
+    # ------------------------------------------------------------------ commands
+    def _ack(self, command: int, result: int, m) -> None:
+        self._send(
+            self.tx.command_ack_encode(
+                command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
+            )
+        )
+
+    def _command(self, cmd: int, p: list, m, frame: int | None) -> None:
+        self.counters.commands += 1
+        after = None
+        if cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            r = self._arm(p)
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            r = self._set_mode(int(p[0]) if math.isfinite(p[0]) else 0, None, p[1], p[2])
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            r = self._takeoff(p, frame)
+        elif cmd == mavlink.MAV_CMD_NAV_LAND:
+            r = self._land()
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            r = self._set_interval(p[0], p[1])
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            msgid = int(p[0]) if math.isfinite(p[0]) else -1
+            r = R_ACCEPTED if self._can_build(msgid) else R_DENIED
+            if r == R_ACCEPTED:
+                after = msgid
+        elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            r, after = R_ACCEPTED, AUTOPILOT_VERSION
+        elif cmd == mavlink.MAV_CMD_GET_HOME_POSITION:
+            r, after = R_ACCEPTED, HOME_POSITION
+        else:
+            self.counters.commands_unknown += 1
+            log.info("sysid %d: unsupported command %d", self.sysid, cmd)
+            r = R_UNSUPPORTED
+        self._ack(cmd, r, m)
+        if after is not None:
+            self._send_message(after)
+
+    def _arm(self, p: list) -> int:
+        force = abs(p[1] - 21196.0) < 0.5 if math.isfinite(p[1]) else False
+        fleet, i = self.fleet, self.i
+        if p[0] > 0.5:
+            if self.armed:
+                return R_ACCEPTED
+            if fleet.frozen[i] and not force:
+                return R_FAILED if not self.px4 else R_DENIED
+            if not self.px4 and self.mode not in _APM_ARMABLE and not force:
+                self._statustext("Arm: Mode not armable", mavlink.MAV_SEVERITY_CRITICAL)
+                return R_FAILED
+            if self.px4 and self.mode == "offboard" and not self._stream_ok() and not force:
+                return R_DENIED
+            self.armed = True
+            fleet.motors_on[i] = True
+            self.landed_since = self.now
+            if self.control == "idle":
+                self._do_hold()
+            log.info("sysid %d: armed", self.sysid)
+            return R_ACCEPTED
+        if not self.armed:
+            return R_ACCEPTED
+        if self.in_air and not force:
+            return R_DENIED if self.px4 else R_FAILED
+        self._disarm()
+        return R_ACCEPTED
+
+    def _disarm(self) -> None:
+        self.armed = False
+        self.fleet.motors_on[self.i] = False
+        self.control = "idle"
+        self.active_target = None
+        log.info("sysid %d: disarmed", self.sysid)
+
+    def _set_mode(
+        self, base_mode: int, custom_mode: int | None, p2: float = 0.0, p3: float = 0.0
+    ) -> int:
+        """DO_SET_MODE (custom_mode None: main/sub or mode number in p2/p3) or SET_MODE."""
+        if not (base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            return R_DENIED
+        if self.px4:
+            if custom_mode is None:
+                main = int(p2) if math.isfinite(p2) else 0
+                sub = int(p3) if math.isfinite(p3) else 0
+            else:
+                main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+            if main == 4 and sub == 0:
+                sub = 3  # AUTO without sub mode: loiter
+            want = px4_mode(main, sub)
+            name = next((k for k, v in PX4_MODES.items() if v == want), None)
+            if name == "offboard":
+                if not self._stream_ok():
+                    log.info("sysid %d: OFFBOARD rejected: no setpoint stream", self.sysid)
+                    return R_TEMP_REJECTED
+                self.mode = "offboard"
+                self.failsafe = False
+                self._apply_setpoint()
+                return R_ACCEPTED
+            if name in ("hold", "posctl", "ready"):
+                self.mode = "hold" if name == "ready" else name
+                self.failsafe = False
+                self._do_brake_hold()
+                return R_ACCEPTED
+            if name == "land":
+                return self._land()
+            if name == "takeoff":
+                return self._takeoff([math.nan] * 7, None)
+            return R_TEMP_REJECTED  # manual modes need RC, which the SITL does not have
+        number = int(custom_mode if custom_mode is not None else (p2 if math.isfinite(p2) else -1))
+        name = next((k for k, v in APM_MODES.items() if v == number), None)
+        if name is None:
+            return R_FAILED
+        self.mode = name
+        self.failsafe = False
+        if name == "land":
+            self._start_land()
+        elif self.armed:
+            if name == "guided":
+                self.guided_submode = "pos"
+                self._do_brake_hold()
+            else:
+                self._do_brake_hold()
+        return R_ACCEPTED
+
+    def _takeoff(self, p: list, frame: int | None) -> int:
+        alt = p[6]
+        if self.px4:
+            home_amsl = self.origin.alt_m
+            if not math.isfinite(alt) or alt - home_amsl < 0.5:
+                rel = self.param("MIS_TAKEOFF_ALT")  # PX4: param7 is AMSL; NaN -> MIS_TAKEOFF_ALT
+            else:
+                rel = alt - home_amsl
+            if not self.armed:
+                return R_DENIED
+        else:
+            if frame is not None and frame != mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT:
+                return R_DENIED
+            if not self.armed or self.mode != "guided" or self.in_air:
+                return R_FAILED
+            if not math.isfinite(alt) or alt <= 0:
+                return R_FAILED
+            rel = alt
+        if self.in_air and self.px4:
+            return R_ACCEPTED
+        fleet, i = self.fleet, self.i
+        target = fleet.p[i].copy()
+        target[2] = -float(rel)
+        fleet.set_target(i, pos=target)
+        self.control = "takeoff"
+        self.active_target = (mavlink.MAV_FRAME_LOCAL_NED, 0x0DF8, target, np.zeros(3), np.zeros(3))
+        if self.px4:
+            self.mode = "takeoff"
+        log.info("sysid %d: take-off to %.1f m", self.sysid, rel)
+        return R_ACCEPTED
+
+    def _land(self) -> int:
+        if self.px4:
+            self.mode = "land"
+        else:
+            self.mode = "land"
+        self._start_land()
+        return R_ACCEPTED
+
+    def _start_land(self) -> None:
+        fleet, i = self.fleet, self.i
+        rate = fleet.params.descent_rate_m_s * 0.7
+        fleet.set_target(
+            i, pos=np.array([fleet.p[i, 0], fleet.p[i, 1], np.nan]), vel=np.array([0, 0, rate])
+        )
+        self.control = "land"
+        self.active_target = (
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0x0DC4,
+            fleet.p_sp[i].copy(),
+            fleet.v_ff[i].copy(),
+            np.zeros(3),
+        )
+
+    def _do_hold(self) -> None:
+        self.fleet.hold_position(self.i)
+        self.control = "hold"
+        self.active_target = (
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0x0DF8,
+            self.fleet.p_sp[self.i].copy(),
+            np.zeros(3),
+            np.zeros(3),
+        )
+
+    def _do_brake_hold(self) -> None:
+        """Brake to a stop (velocity zero), then hold the position where it stopped."""
+        if not self.armed:
+            return
+        self.fleet.brake(self.i)
+        self.control = "brake"
+        self.active_target = (
+            mavlink.MAV_FRAME_LOCAL_NED,
+            0x0DC7,
+            np.zeros(3),
+            np.zeros(3),
+            np.zeros(3),
+        )
+
+    def _set_interval(self, msgid_f: float, interval_us: float) -> int:
+        if not (math.isfinite(msgid_f) and math.isfinite(interval_us)):
+            return R_DENIED
+        msgid = int(msgid_f)
+        if not self._can_build(msgid):
+            return R_DENIED
+        if interval_us < 0:
+            self.rates_hz[msgid] = 0.0
+        elif interval_us == 0:
+            self.rates_hz[msgid] = DEFAULT_RATES_HZ[self.flavour].get(msgid, 0.0)
+        else:
+            self.rates_hz[msgid] = 1e6 / interval_us
+        self.next_due[msgid] = self.now
+        return R_ACCEPTED
+
+    def _request_data_stream(self, stream_id: int, rate_hz: int, start: int) -> None:
+        groups = (
+            list(APM_STREAM_GROUPS) if stream_id == mavlink.MAV_DATA_STREAM_ALL else [stream_id]
+        )
+        for g in groups:
+            for msgid in APM_STREAM_GROUPS.get(g, ()):
+                self.rates_hz[msgid] = float(rate_hz) if start and rate_hz > 0 else 0.0
+                self.next_due[msgid] = self.now
+
+    # ------------------------------------------------------------------ parameters
+    def _encode_param(self, name: str) -> tuple[float, int]:
+        value, is_int = self.params[name]
+        if not is_int:
+            return float(value), mavlink.MAV_PARAM_TYPE_REAL32
+        if self.px4:  # PX4 sends int32 bytewise in the float field
+            return struct.unpack("<f", struct.pack("<i", int(value)))[
+                0
+            ], mavlink.MAV_PARAM_TYPE_INT32
+        return float(value), mavlink.MAV_PARAM_TYPE_INT32
+
+    def _param_value(self, index: int) -> None:
+        name = self._param_names[index]
+        v, t = self._encode_param(name)
+        self._send(self.tx.param_value_encode(_param_id(name), v, t, len(self._param_names), index))
+
+    def _param_set(self, m) -> None:
+        name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else ""
+        if name not in self.params:
+            log.info("sysid %d: PARAM_SET of unknown %r ignored", self.sysid, name)
+            return
+        is_int = self.params[name][1]
+        if is_int and self.px4 and m.param_type != mavlink.MAV_PARAM_TYPE_REAL32:
+            value = struct.unpack("<i", struct.pack("<f", m.param_value))[0]
+        else:
+            value = m.param_value
+        if not math.isfinite(value):
+            log.warning("sysid %d: PARAM_SET %s non-finite ignored", self.sysid, name)
+        else:
+            self.params[name][0] = int(round(value)) if is_int else float(value)
+        self._param_value(self._param_names.index(name))
+
+    # ------------------------------------------------------------------ setpoints
+    def _stream_ok(self) -> bool:
+        return self.now - self.last_sp_time <= OFFBOARD_STREAM_MAX_AGE_S
+
+    def _setpoint(self, m) -> None:
+        mask = int(m.type_mask)
+        frame = int(m.coordinate_frame)
+        pos = np.array([m.x, m.y, m.z], dtype=float)
+        vel = np.array([m.vx, m.vy, m.vz], dtype=float)
+        acc = np.array([m.afx, m.afy, m.afz], dtype=float)
+        if self.px4:
+            if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
+                self._reject(f"coordinate frame {frame} unsupported")
+                return
+            if mask & _FORCE_SET and (mask & _IGN_ACC) != _IGN_ACC:
+                self._reject("force setpoint not supported")
+                return
+            for k in range(3):  # an ignore bit set -> that component NaN
+                if mask & (1 << k):
+                    pos[k] = np.nan
+                if mask & (8 << k):
+                    vel[k] = np.nan
+                if mask & (64 << k):
+                    acc[k] = np.nan
+            if not self._values_ok(pos, vel, acc, mask):
+                return
+            if np.all(np.isnan(np.concatenate([pos, vel, acc]))):
+                self._reject("invalid setpoint: position, velocity and acceleration all ignored")
+                return
+            if frame == mavlink.MAV_FRAME_BODY_NED:  # yaw is 0: body axes = NED axes, pos relative
+                pos = pos + self.fleet.p[self.i]
+            self.last_sp = (frame, mask, pos, vel, acc)
+            self.last_sp_time = self.now
+            self.counters.setpoints_ok += 1
+            if self.mode == "offboard":
+                self._apply_setpoint()
+            return
+        # ArduPilot Copter
+        if self.mode != "guided" or not self.armed or not self.in_air:
+            self.counters.setpoints_ignored += 1
+            return
+        if frame not in (1, 7, 8, 9):
+            self._reject(f"coordinate frame {frame} unsupported")
+            self._do_brake_hold()
+            return
+        use_p = not (mask & _IGN_POS)
+        use_v = not (mask & _IGN_VEL)
+        use_a = not (mask & _IGN_ACC)
+        if use_a and mask & _FORCE_SET:
+            self._reject("force setpoint not supported")
+            self._do_brake_hold()
+            return
+        if not (
+            (use_p and use_v)
+            or (use_v and not use_p)
+            or (use_a and not use_p and not use_v)
+            or (use_p and not use_a)
+        ):
+            self._reject(f"type_mask {mask} combination unsupported")
+            self._do_brake_hold()
+            return
+        for used, arr, name in (
+            (use_p, pos, "position"),
+            (use_v, vel, "velocity"),
+            (use_a, acc, "acceleration"),
+        ):
+            if used and np.isnan(arr).any():
+                self._reject(f"NaN {name} (type_mask {mask})")
+                self._do_brake_hold()
+                return
+        nan3 = np.full(3, np.nan)
+        pos, vel, acc = (pos if use_p else nan3), (vel if use_v else nan3), (acc if use_a else nan3)
+        if not self._values_ok(pos, vel, acc, mask):
+            self._do_brake_hold()
+            return
+        if use_p and frame in (7, 8, 9):  # offset frames; yaw is 0 so body = NED
+            pos = pos + self.fleet.p[self.i]
+        self.guided_submode = "pos" if use_p else ("vel" if use_v else "accel")
+        self.last_sp = (frame, mask, pos, vel, acc)
+        self.last_sp_time = self.now
+        self.counters.setpoints_ok += 1
+        self._apply_setpoint()
+
+    def _values_ok(self, pos, vel, acc, mask) -> bool:
+        """Given (non-NaN) components must be finite and in range; ArduPilot: no NaN at all."""
+        groups = (
+            ("position", pos, MAX_ABS_POS_M),
+            ("velocity", vel, MAX_ABS_VEL_M_S),
+            ("acceleration", acc, MAX_ABS_ACC_M_S2),
+        )
+        for name, arr, lim in groups:
+            given = arr[~np.isnan(arr)]
+            if given.size and not np.all(np.isfinite(given)):
+                self._reject(f"non-finite {name} (type_mask {mask})")
+                return False
+            if given.size and np.any(np.abs(given) > lim):
+                self._reject(f"{name} out of range (|value| > {lim:g})")
+                return False
+            if not self.px4 and 0 < np.isnan(arr).sum() < 3:
+                self._reject(f"NaN {name} component (type_mask {mask})")
+                return False
+        return True
+
+    def _apply_setpoint(self) -> None:
+        if self.last_sp is None or not self.armed:
+            return
+        frame, mask, pos, vel, acc = self.last_sp
+        self.fleet.set_target(self.i, pos=pos, vel=vel, acc=acc)
+        self.control = "setpoint"
+        self.active_target = (frame, mask, pos, vel, acc)
+
+    # ------------------------------------------------------------------ time step
+    def update(self, now: float) -> None:
+        """Mode logic and failsafes at simulated time ``now`` [s]; call before the physics step."""
+        self.now = now
+        fleet, i = self.fleet, self.i
+        if fleet.frozen[i]:
+            return
+        landed = bool(fleet.landed[i])
+        if self.armed:
+            if self.control == "takeoff":
+                err = abs(fleet.p[i, 2] - fleet.p_sp[i, 2])
+                if err < 0.1 and abs(fleet.v[i, 2]) < 0.2:
+                    self.control = "hold"
+                    if self.px4:
+                        self.mode = "hold"
+                    log.info("sysid %d: take-off complete", self.sysid)
+            elif self.control == "brake":
+                if np.linalg.norm(fleet.v[i]) < 0.2:
+                    self._do_hold()
+            elif self.control == "land" and landed:
+                if not self.px4 or now - self.landed_since >= self.param("COM_DISARM_LAND"):
+                    self._disarm()
+                    if self.px4:
+                        self.mode = "hold"
+            if not landed or self.control == "takeoff":
+                self.landed_since = now
+            elif self.control != "land":
+                delay = self.param("COM_DISARM_PRFLT") if self.px4 else self.param("DISARM_DELAY")
+                if delay > 0 and now - self.landed_since >= delay:
+                    log.info("sysid %d: auto-disarm after %.0f s on the ground", self.sysid, delay)
+                    self._disarm()
+        # setpoint time-outs
+        if self.px4 and self.mode == "offboard":
+            loss_t = self.param("COM_OF_LOSS_T")
+            if now - self.last_sp_time > loss_t:
+                log.warning(
+                    "sysid %d: offboard setpoints lost for %.2f s: AUTO.LOITER", self.sysid, loss_t
+                )
+                self.mode = "hold"
+                self.failsafe = True
+                self.counters.failsafes += 1
+                self._statustext("Failsafe: offboard lost, holding", mavlink.MAV_SEVERITY_WARNING)
+                self._do_brake_hold()
+        elif (
+            not self.px4
+            and self.mode == "guided"
+            and self.control == "setpoint"
+            and self.guided_submode in ("vel", "accel")
+            and now - self.last_sp_time > self.param("GUID_TIMEOUT")
+        ):
+            log.warning("sysid %d: guided setpoints timed out: braking", self.sysid)
+            self.counters.failsafes += 1
+            self._do_brake_hold()
+
+    # ------------------------------------------------------------------ telemetry
+    def send_due(self, now: float) -> None:
+        """Send every stream whose time has come."""
+        self.now = now
+        for msgid, hz in self.rates_hz.items():
+            if hz <= 0:
+                continue
+            due = self.next_due.get(msgid, 0.0)
+            if now + 1e-9 >= due:
+                period = 1.0 / hz
+                due += period
+                if due < now:
+                    due = now + period
+                self.next_due[msgid] = due
+                self._send_message(msgid)
+
+    def _can_build(self, msgid: int) -> bool:
+        return msgid in _BUILDERS
+
+    def _send_message(self, msgid: int) -> None:
+        msg = _BUILDERS[msgid](self)
+        if msg is not None:
+            self._send(msg)
+
+    def _time_ms(self) -> int:
+        return int(round(self.now * 1000)) & 0xFFFFFFFF
+
+    def _heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.px4:
+            base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+            if self.mode in ("offboard", "hold", "takeoff", "land", "posctl"):
+                base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+            if self.mode in ("hold", "takeoff", "land"):
+                base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        else:
+            base |= (
+                mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+            )
+            if self.mode == "guided":
+                base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
+        elif self.armed:
+            status = mavlink.MAV_STATE_ACTIVE
+        else:
+            status = mavlink.MAV_STATE_STANDBY
+        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+        return self.tx.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status, 3
+        )
+
+    def _sys_status(self):
+        return self.tx.sys_status_encode(
+            SENSORS_ALL, SENSORS_ALL, SENSORS_ALL, 200, 16000, -1, 100, 0, 0, 0, 0, 0, 0
+        )
+
+    def _attitude(self):
+        a = self.fleet.a[self.i]
+        pitch = -math.atan2(a[0], GRAVITY_M_S2)
+        roll = math.atan2(a[1], GRAVITY_M_S2)
+        return self.tx.attitude_encode(self._time_ms(), roll, pitch, 0.0, 0.0, 0.0, 0.0)
+
+    def _local_position(self):
+        p, v = self.fleet.measured(self.i)
+        return self.tx.local_position_ned_encode(
+            self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2]
+        )
+
+    def _global_position(self):
+        p, v = self.fleet.measured(self.i)
+        lat, lon, alt = self.origin.to_geodetic(p)
+        vc = np.clip(np.round(v * 100.0), -32767, 32767).astype(int)
+        return self.tx.global_position_int_encode(
+            self._time_ms(),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(alt * 1000.0)),
+            int(round(-p[2] * 1000.0)),
+            int(vc[0]),
+            int(vc[1]),
+            int(vc[2]),
+            0,
+        )
+
+    def _extended_sys_state(self):
+        if self.fleet.landed[self.i]:
+            state = mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif self.control == "takeoff":
+            state = mavlink.MAV_LANDED_STATE_TAKEOFF
+        elif self.control == "land":
+            state = mavlink.MAV_LANDED_STATE_LANDING
+        else:
+            state = mavlink.MAV_LANDED_STATE_IN_AIR
+        return self.tx.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, state)
+
+    def _home_position(self):
+        o = self.origin
+        return self.tx.home_position_encode(
+            int(round(o.lat_deg * 1e7)),
+            int(round(o.lon_deg * 1e7)),
+            int(round(o.alt_m * 1000)),
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            int(self.now * 1e6),
+        )
+
+    def _gps_global_origin(self):
+        o = self.origin
+        return self.tx.gps_global_origin_encode(
+            int(round(o.lat_deg * 1e7)),
+            int(round(o.lon_deg * 1e7)),
+            int(round(o.alt_m * 1000)),
+            int(self.now * 1e6),
+        )
+
+    def _autopilot_version(self):
+        if self.px4:
+            sw = (1 << 24) | (15 << 16) | (4 << 8) | 255
+        else:
+            sw = (4 << 24) | (5 << 16) | (6 << 8) | 255
+        return self.tx.autopilot_version_encode(
+            CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + self.sysid
+        )
+
+    def _position_target(self):
+        t = self.active_target
+        if t is None:
+            return None
+        frame, mask, pos, vel, acc = t
+        f = [float(x) if math.isfinite(x) else 0.0 for x in (*pos, *vel, *acc)]
+        return self.tx.position_target_local_ned_encode(self._time_ms(), frame, mask, *f, 0.0, 0.0)
+
+
+_BUILDERS: dict[int, Callable[[Autopilot], object]] = {
+    HEARTBEAT: Autopilot._heartbeat,
+    SYS_STATUS: Autopilot._sys_status,
+    ATTITUDE: Autopilot._attitude,
+    LOCAL_POSITION_NED: Autopilot._local_position,
+    GLOBAL_POSITION_INT: Autopilot._global_position,
+    EXTENDED_SYS_STATE: Autopilot._extended_sys_state,
+    HOME_POSITION: Autopilot._home_position,
+    GPS_GLOBAL_ORIGIN: Autopilot._gps_global_origin,
+    AUTOPILOT_VERSION: Autopilot._autopilot_version,
+    POSITION_TARGET_LOCAL_NED: Autopilot._position_target,
+}
