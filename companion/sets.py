@@ -584,11 +584,13 @@ def protection_zone(
 
 def set_contains_set(outer: InvariantSet, inner: InvariantSet, tol: float = 1e-7) -> bool:
     """True when ``inner`` is a subset of ``outer`` (one LP per row of ``outer``)."""
-    lp = _LP()
-    Gi = inner.H[: inner.H.shape[0] // 2] / inner.h[: inner.H.shape[0] // 2, None]
     for H_row, h_row in zip(outer.H, outer.h, strict=True):
-        val, _ = lp.maximize(H_row / h_row, Gi)
-        if val > 1.0 + tol:
+        res = linprog(-H_row, A_ub=inner.H, b_ub=inner.h, bounds=(None, None), method="highs")
+        if res.status == 3:
+            return False
+        if res.status != 0:
+            raise SetComputationError(f"LP failed: {res.message}")
+        if -res.fun > h_row + tol * max(1.0, abs(h_row)):
             return False
     return True
 
@@ -615,10 +617,12 @@ def _embed_product(
 ) -> InvariantSet:
     rows = []
     for s, ix in zip(sets, idx, strict=True):
-        G = np.zeros((s.n_halfspaces, n))
-        G[:, ix] = s.H / s.h[:, None]
+        half = s.n_halfspaces // 2  # symmetric sets: [G; -G]
+        G = np.zeros((half, n))
+        G[:, ix] = s.H[:half] / s.h[:half, None]
         rows.append(G)
-    H = np.vstack(rows)
+    G = np.vstack(rows)
+    H = np.vstack([G, -G])
     return InvariantSet(
         H,
         np.ones(H.shape[0]),
@@ -798,14 +802,34 @@ def _sample_inside(xi: InvariantSet, lo, hi, count: int, rng: np.random.Generato
     return np.vstack(got)[:count]
 
 
-def _limit_excess(design: SetsDesign, traj: np.ndarray) -> np.ndarray:
-    """Largest relative excess over (3)(8) per trajectory: traj (T, q, n) -> (q,)."""
+def _stop_excess(design: SetsDesign, X0: np.ndarray, steps: int) -> tuple[np.ndarray, ...]:
+    """Stops from error states X0 (q, n) for ``steps`` steps, streamed (no trajectory stored).
+
+    Returns
+    -------
+    excess : ndarray, shape (q,)
+        Largest relative excess over (3)(8) along each stop (``<= 0`` means within limits).
+    peak_p, peak_v, peak_a : float
+        Largest |position error|, |speed|, |emergency input| over all stops.
+    """
     m, L = design.model, design.limits
-    peak = np.abs(traj).max(axis=0)  # (q, n)
-    p = peak[:, m.pos].max(axis=1) / L.emergency_box_m
-    v = peak[:, m.vel].max(axis=1) / L.v_emergency_m_s
-    a = np.abs(traj @ design.controller.K.T).max(axis=0).max(axis=1) / L.a_emergency_m_s2
-    return np.maximum(np.maximum(p, v), a) - 1.0
+    A_cl_T = design.controller.closed_loop_A.T
+    K_T = design.controller.K.T
+    x = np.asarray(X0, dtype=float)
+    peak = np.abs(x)
+    peak_u = np.abs(x @ K_T)
+    for _ in range(steps):
+        x = x @ A_cl_T
+        np.maximum(peak, np.abs(x), out=peak)
+        np.maximum(peak_u, np.abs(x @ K_T), out=peak_u)
+    p = peak[:, m.pos].max(axis=1)
+    v = peak[:, m.vel].max(axis=1)
+    a = peak_u.max(axis=1)
+    excess = (
+        np.maximum(np.maximum(p / L.emergency_box_m, v / L.v_emergency_m_s), a / L.a_emergency_m_s2)
+        - 1.0
+    )
+    return excess, float(p.max()), float(v.max()), float(a.max())
 
 
 def _zone_trials(design: SetsDesign, rng: np.random.Generator, trials: int, steps: int):
@@ -899,20 +923,12 @@ def validate(design: SetsDesign, n_samples: int = 1000, seed: int = 0) -> Valida
     V = _full_vertices(design, rng, budget=max(n_samples, 1))
     lo, hi = V.min(axis=0), V.max(axis=0)
     X = np.vstack([V, _sample_inside(design.xi, lo, hi, n_samples, rng)])
-    traj = design.controller.simulate(X, np.zeros_like(X), steps)
-    excess = _limit_excess(design, traj)
+    excess, peak_p, peak_v, peak_a = _stop_excess(design, X, steps)
     violations = int(np.sum(excess > 1e-7))
-    K = design.controller.K
     b = design.xi_v.box_bound_m_s
-    starts = np.array(
-        [m.state(np.zeros(m.n_axes), 1.01 * b[j] * np.eye(m.n_axes)[j]) for j in range(m.n_axes)]
-    )
-    tight = int(
-        np.sum(
-            _limit_excess(design, design.controller.simulate(starts, np.zeros_like(starts), steps))
-            > 1e-9
-        )
-    )
+    starts = np.zeros((m.n_axes, m.n_states))
+    starts[np.arange(m.n_axes), m.vel.start + np.arange(m.n_axes)] = 1.01 * b
+    tight = int(np.sum(_stop_excess(design, starts, steps)[0] > 1e-9))
     trials, bad, min_d, over = _zone_trials(design, rng, 12 * m.n_axes + 40, steps)
     return Validation(
         samples=int(len(X)),
@@ -920,9 +936,9 @@ def validate(design: SetsDesign, n_samples: int = 1000, seed: int = 0) -> Valida
         violations=violations,
         steps=steps,
         settling_steps=settling,
-        max_position_m=float(np.max(np.abs(traj[..., m.pos]))),
-        max_speed_m_s=float(np.max(np.abs(traj[..., m.vel]))),
-        max_accel_m_s2=float(np.max(np.abs(traj @ K.T))),
+        max_position_m=peak_p,
+        max_speed_m_s=peak_v,
+        max_accel_m_s2=peak_a,
         tight_axes=tight,
         n_axes=m.n_axes,
         zone_trials=trials,
