@@ -541,26 +541,34 @@ def protection_zone(
 ) -> ProtectionZone:
     """Half-width of a vehicle's box protection zone (Section V, Fig. 2b).
 
-    Derivation. Let ``w`` be the half-width. The separation rows (16a)(16b) keep the zones of
-    two vehicles i, j apart: at the last instant both plans were feasible,
-    ``|p_i - p_j|_inf >= 2 w``, so along some axis the centres differ by at least ``2 w``.
-    Suppose i becomes infeasible at t_e and starts its stop; by (16c) its state is in Xi, so by
-    (6)(8) it stays within ``r_er`` of ``p_i(t_e)`` along every axis. Its neighbour j may notice
-    only one period later (or be pushed by a disturbance, Fig. 2b), and in that period it can
-    move at most ``d = v_max Ts + a_er Ts^2 / 2`` along each axis, where ``v_max`` is the Xi_v box
-    bound (the fastest any vehicle flies while (16c) holds) and ``a_er`` the largest
-    acceleration there is. Then j stops within about ``r_er`` of where it began its stop. Along
-    the separating axis the gap between the two vehicles' positions is therefore at least
-    ``2 w - d - 2 r_er - (overshoot of j)``; asking for the collision distance c plus the
-    optional minimum separation s, with each zone holding half of them and one full step ``d``
-    per vehicle, gives::
+    Derivation. Let ``w`` be the half-width, ``r = r_er`` the emergency box (8), ``c`` the
+    collision distance and ``s`` the optional minimum separation.
 
-        w = r_er + d + c / 2 + s / 2
+    1. The separation rows (16a)(16b) keep the zones of two vehicles i, j from overlapping at
+       every instant the local problems are feasible: ``|p_i - p_j|_inf >= 2 w``, i.e. along
+       some axis the centres are at least ``2 w`` apart.
+    2. Vehicle i finds P_i infeasible at t_e and starts its stop. Its state is in Xi because
+       (16c) held, so by (6)(8) it stays within ``r`` of ``p_i(t_e)`` along every axis.
+    3. Its neighbour j may find out one period later (Fig. 2b: the zones may already be
+       violated by disturbances, model mismatch or a wrong prediction). In that period it moves
+       at most ``d = v_max Ts + a_er Ts^2 / 2`` along each axis: ``v_max`` is the Xi_v box bound,
+       the fastest any vehicle flies while (16c) holds, and ``a_er`` the largest acceleration
+       there is. Then j stops within ``r`` (plus a small overshoot ``o``, because its worst-case
+       step may end slightly outside Xi_v, at speed up to ``v_max + a_er Ts``) of where it
+       started its stop.
+    4. Along the separating axis the two vehicles are therefore always at least
+       ``2 w - d - 2 r - o`` apart. Giving each zone its emergency box, one full worst-case
+       step and half of ``c + s``::
 
-    The second ``d`` (one per zone rather than one per pair) covers the symmetric case of both
-    vehicles making one late step, and the overshoot of j's emergency box when its worst-case
-    step left it slightly outside Xi_v (speed ``v_max + a_er Ts``); :func:`validate` simulates
-    the pair and reports that overshoot, which is smaller than ``d``.
+           w = r + d + c / 2 + s / 2
+
+       leaves a gap ``>= c + s + (d - o)``. The overshoot ``o`` is smaller than ``d`` for the
+       paper's limits (:func:`validate` simulates the encounter and reports ``o``), and the
+       same ``w`` also covers both vehicles making one late step whose end respects (16c)
+       (each then moves at most ``d``, stops within ``r``: gap ``>= c + s``).
+
+    Since Euclidean distance is at least the distance along one axis, the vehicles never come
+    closer than ``c + s``.
 
     Parameters
     ----------
