@@ -696,11 +696,13 @@ def _compute(
 
 
 _CACHE: dict[str, SetsDesign] = {}
+_GAINS: dict[tuple, np.ndarray] = {}
 
 
 def clear_cache() -> None:
-    """Forget every cached :class:`SetsDesign` (benchmarks use this for cold timings)."""
+    """Forget every cached :class:`SetsDesign` and gain (benchmarks use this for cold timings)."""
     _CACHE.clear()
+    _GAINS.clear()
 
 
 def _key(model: LinearModel, K: np.ndarray, limits: Limits, protection, weights, n_samples, seed):
@@ -732,7 +734,10 @@ def design_sets_for(
         If (A, B) is not stabilizable.
     SetComputationError
     """
-    K = lqr_gain(model, weights)
+    gkey = (model.A.tobytes(), model.B.tobytes(), model.A.shape, model.B.shape, weights)
+    K = _GAINS.get(gkey)
+    if K is None:  # the gain is a function of (A, B, weights): computed once per process
+        K = _GAINS[gkey] = lqr_gain(model, weights)
     key = _key(model, K, limits, protection, weights, n_samples, seed)
     hit = _CACHE.get(key)
     if hit is not None:
