@@ -639,6 +639,10 @@ class AutopilotAdapter:
             received_at_s=self._lpn_at,
         )
 
+    def state_age_s(self) -> float:
+        """Since the last valid LOCAL_POSITION_NED was read [s, clock] (inf if none)."""
+        return math.inf if self._lpn is None else self.clock() - self._lpn_at
+
     def heartbeat_age_s(self) -> float:
         """Since the last autopilot HEARTBEAT [s, clock] (inf if none)."""
         return math.inf if self._hb_at is None else self.clock() - self._hb_at

@@ -315,6 +315,7 @@ def open_connection(
     signing: Any = None,
     tlog: _TlogSink | None = None,
     monotonic: Callable[[], float] = time.monotonic,
+    connect_retries: int = 3,
 ) -> Link:
     """Open a MAVLink 2 :class:`Link` from a pymavlink URL.
 
@@ -333,6 +334,8 @@ def open_connection(
         Records both directions.
     monotonic : callable
         Clock bounding the receive waits.
+    connect_retries : int
+        ``tcp:`` only: connection attempts after the first (about 1 s apart).
 
     Raises
     ------
@@ -346,6 +349,7 @@ def open_connection(
         "source_component": source_component,
         "robust_parsing": True,
         "autoreconnect": False,
+        "retries": max(0, int(connect_retries)),
     }
     device = url
     is_log = url.lower().endswith(_TLOG_SUFFIXES)

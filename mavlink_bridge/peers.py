@@ -324,6 +324,8 @@ class PeerView:
         (its reachable set), not drop it.
     heartbeat_age_s : float or None
         Since the last companion HEARTBEAT, on the receive clock [s] (None if never).
+    jumped : bool
+        The last accepted state was inconsistent with the one before (see ``max_speed_m_s``).
     """
 
     sysid: int
@@ -335,6 +337,7 @@ class PeerView:
     r_e_pos_ned_m: np.ndarray | None
     stale: bool
     heartbeat_age_s: float | None
+    jumped: bool = False
 
 
 @dataclass
@@ -343,6 +346,7 @@ class _Entry:
     hb_at_s: float | None = None
     hb_emergency: bool = False
     stale: bool = False
+    jumped: bool = False
 
 
 @dataclass
@@ -361,6 +365,10 @@ class PeerTable:
         Dead reckoning used by :meth:`snapshot`.
     max_future_s : float
         A state stamped more than this ahead of the receive clock is rejected.
+    max_speed_m_s : float
+        A new state farther from the dead-reckoned previous one than ``max_speed_m_s`` times
+        the time between them (+1 m) is accepted but counted as a ``jump`` and logged: the
+        newest report is the best information, and the caller sees ``PeerView.jumped``.
     max_range_m : float
         Positions farther from the team origin are rejected as absurd.
     """
@@ -371,6 +379,7 @@ class PeerTable:
     predictor: Predictor = constant_velocity_predictor
     max_future_s: float = 0.5
     max_range_m: float = 50_000.0
+    max_speed_m_s: float = 50.0
     _peers: dict[int, _Entry] = field(default_factory=dict, init=False, repr=False)
     _counts: dict[str, int] = field(default_factory=dict, init=False, repr=False)
     _stale_transitions: int = field(default=0, init=False, repr=False)
@@ -416,6 +425,17 @@ class PeerTable:
                 return self._count(PeerUpdate.DUPLICATE)
             if st.time_s < e.state.time_s:
                 return self._count(PeerUpdate.OUT_OF_ORDER)
+            dt = st.time_s - e.state.time_s
+            guess = e.state.pos_ned_m + e.state.vel_ned_m_s * dt
+            e.jumped = bool(np.linalg.norm(st.pos_ned_m - guess) > self.max_speed_m_s * dt + 1.0)
+            if e.jumped:
+                self._counts["jump"] = self._counts.get("jump", 0) + 1
+                log.warning(
+                    "peer %d jumped %.1f m in %.2f s",
+                    src,
+                    float(np.linalg.norm(st.pos_ned_m - guess)),
+                    dt,
+                )
         e.state = st
         return self._count(PeerUpdate.ACCEPTED)
 
@@ -456,6 +476,7 @@ class PeerTable:
                     r_e_pos_ned_m=st.r_e_pos_ned_m,
                     stale=stale,
                     heartbeat_age_s=None if e.hb_at_s is None else max(0.0, now_s - e.hb_at_s),
+                    jumped=e.jumped,
                 )
             )
         return out

@@ -17,7 +17,12 @@ def free_udp_port() -> int:
 
 
 def link_pair(
-    sysid_a: int = 1, sysid_b: int = 2, *, compid_a: int = 191, compid_b: int = 191, **kwargs: object
+    sysid_a: int = 1,
+    sysid_b: int = 2,
+    *,
+    compid_a: int = 191,
+    compid_b: int = 191,
+    **kwargs: object,
 ) -> tuple[Link, Link]:
     """(listener ``udpin`` on a free port, sender ``udpout`` to it); B must send first."""
     port = free_udp_port()

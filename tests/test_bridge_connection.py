@@ -125,3 +125,20 @@ def test_port_in_use_is_a_named_error():
     s.bind(("127.0.0.1", port))
     with s, pytest.raises(ConnectionError_):
         open_connection(f"udpin:127.0.0.1:{port}", source_system=1)
+
+
+def test_tcp_round_trip_and_refused_is_bounded():
+    port = free_udp_port()
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError_):
+        open_connection(f"tcp:127.0.0.1:{port}", source_system=1, connect_retries=0)
+    assert time.monotonic() - t0 < 3.0
+    srv = open_connection(f"tcpin:127.0.0.1:{port}", source_system=1)
+    cli = open_connection(f"tcp:127.0.0.1:{port}", source_system=2, connect_retries=0)
+    with srv, cli:
+        _hb(cli, 4)
+        m = srv.recv(["HEARTBEAT"], 1.0)
+        assert m is not None and m.get_srcSystem() == 2
+        _hb(srv, 6)
+        r = cli.recv(["HEARTBEAT"], 1.0)
+        assert r is not None and r.system_status == 6

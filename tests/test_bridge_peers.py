@@ -224,3 +224,21 @@ def test_predictor_argument_and_heartbeat_emergency():
         (v,) = table.snapshot(t0 + 0.3)
         assert v.emergency and calls[-1][1] is True
         np.testing.assert_allclose(v.pos_ned_m, [6.0, 0.0, -10.0], atol=POS_ATOL)
+
+
+def test_jump_is_accepted_flagged_and_counted():
+    t0 = T0_US * 1e-6
+    rx, tx = link_pair(1, 2)
+    table = PeerTable(peer_timeout_s=1.0, own_sysid=1, origin=ORIGIN, max_speed_m_s=20.0)
+    with rx, tx:
+        _send_state(tx, t_us=T0_US, pos=[0.0, 0.0, -10.0], vel=[5.0, 0.0, 0.0])
+        _send_state(tx, t_us=T0_US + 100_000, pos=[0.5, 0.0, -10.0], vel=[5.0, 0.0, 0.0])
+        _feed(table, rx, now_s=t0 + 0.1)
+        assert not table.snapshot(t0 + 0.1)[0].jumped
+        # 100 m in 0.1 s: impossible for this vehicle
+        _send_state(tx, t_us=T0_US + 200_000, pos=[100.0, 0.0, -10.0], vel=[5.0, 0.0, 0.0])
+        assert _feed(table, rx, now_s=t0 + 0.2) == [PeerUpdate.ACCEPTED]
+        (v,) = table.snapshot(t0 + 0.2)
+        assert v.jumped
+        np.testing.assert_allclose(v.pos_ned_m, [100.0, 0.0, -10.0], atol=POS_ATOL)
+        assert table.counters().counts["jump"] == 1

@@ -102,6 +102,27 @@ def test_mavlogdump_reads_our_file(tmp_path):
     assert st == [m.time_boot_ms for m in msgs if m.get_type() == "SYSTEM_TIME"]
 
 
+def test_signed_link_tlog_readable_by_mavlogdump(tmp_path):
+    from mavlink_bridge.signing import SigningConfig
+    from mavlink_bridge.testing import link_pair
+
+    path = tmp_path / "signed.tlog"
+    w = TlogWriter(path)
+    a, b = link_pair(1, 2, signing=SigningConfig(bytes(range(32))))
+    a.set_tlog(w)
+    with a, b:
+        b.mav.heartbeat_send(18, 8, 0, 0, 4)
+        assert a.recv(["HEARTBEAT"], 1.0) is not None
+        a.mav.system_time_send(5, 6)
+    w.close()
+    data = path.read_bytes()
+    walked, used = _walk(data)
+    assert used == len(data) and len(walked) == 2
+    assert all(f[2] & 1 for _, f in walked)  # both directions recorded with their signatures
+    rows = _mavlogdump_json(path)
+    assert [r["meta"]["type"] for r in rows] == ["HEARTBEAT", "SYSTEM_TIME"]
+
+
 def test_manual_flush_buffers_until_flush(tmp_path):
     path = tmp_path / "c.tlog"
     w = TlogWriter(path, flush="manual")
