@@ -18,6 +18,15 @@ from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import AccelerationNed
+from mavsdk.plugins.telemetry import FlightMode
+
+
+def _mode_name(fm) -> str:
+    try:
+        return FlightMode(int(fm)).name
+    except (TypeError, ValueError):
+        return getattr(fm, "name", str(fm))
+
 
 SEQUENCE = [(1.0, 2.0), (-1.0, 2.0), (0.0, 1.0)]  # (north accel [m/s^2], duration [s])
 
@@ -92,10 +101,11 @@ async def run(url: str, alt_m: float) -> dict:
     out["end_vel"] = [pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s]
     out["offboard_active_end"] = bool(await offboard.is_active())
     fm = await tel.flight_mode()
-    out["flight_mode"] = str(fm)
+    out["flight_mode"] = _mode_name(fm)
     await offboard.stop()
     await asyncio.sleep(0.5)
-    out["flight_mode_after_stop"] = str(await tel.flight_mode())
+    fm = await tel.flight_mode()
+    out["flight_mode_after_stop"] = _mode_name(fm)
     out["ok"] = True
     return out
 
