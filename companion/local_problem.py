@@ -178,6 +178,11 @@ class LocalProblemParams:
     reachable_big_m: bool = True  # False: one constant M per family (textbook)
     prune: bool = True  # False: every binary free
     exactly_one_side: bool = True  # False: sum b >= 1
+    highs_heuristics: bool = False  # HiGHS primal heuristics (RINS, RENS, FJ, ...)
+    lp_dive: bool = True  # LP bound + rounding before branch and bound
+    lp_presolve: bool = True  # presolve for the LPs of the dive / branch and bound (measured)
+    root_lp_presolve: bool = True  # presolve for the root LP relaxation
+    max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
@@ -592,6 +597,8 @@ class _Data:
     cost: np.ndarray  # column costs (right-of-way changes the binary costs)
     n_free: int
     em_states: dict  # neighbour index -> (states, inputs)
+    free_cols: np.ndarray  # (f,) int32 free binaries
+    free_groups: np.ndarray  # (f,) disjunction id of each free binary
 
 
 def _speed_boxes(params: LocalProblemParams, relax: bool) -> np.ndarray:
@@ -702,7 +709,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     rows_c: list[np.ndarray] = []
     cols_c: list[np.ndarray] = []
     vals_c: list[np.ndarray] = []
+    grp_c: list[np.ndarray] = []
     n_free = 0
+    n_groups = 0
     ids = d["ids"]
     # global bounds for the textbook constant-M variant
     glo = traj_lo.min(axis=(0, 1))
@@ -710,7 +719,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
 
     def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None):
         """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
-        nonlocal n_free
+        nonlocal n_free, n_groups
         if not p.reachable_big_m:
             span = (ghi - glo)[sides_a]
             Lc = -np.broadcast_to(span, L.shape) - 1.0
@@ -754,6 +763,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         rows_c.append(rows[free])
         cols_c.append(bcols[free])
         vals_c.append(-M[free])
+        grp = n_groups + np.arange(L.shape[0] * L.shape[1]).reshape(L.shape[0], L.shape[1])
+        grp_c.append(np.broadcast_to(grp[..., None], L.shape)[free])
+        n_groups += L.shape[0] * L.shape[1]
         n_free += int(free.sum())
 
     # pairs
@@ -829,8 +841,20 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)
+    groups = np.concatenate(grp_c) if grp_c else np.zeros(0, dtype=int)
     return _Data(
-        col_lb, col_ub, row_lb, row_ub, coeff_rows, coeff_cols, coeff_vals, cost, n_free, em_states
+        col_lb,
+        col_ub,
+        row_lb,
+        row_ub,
+        coeff_rows,
+        coeff_cols,
+        coeff_vals,
+        cost,
+        n_free,
+        em_states,
+        coeff_cols.astype(np.int32),
+        groups,
     )
 
 
@@ -842,6 +866,16 @@ _STATUS_NAMES = {
     highspy.HighsModelStatus.kInfeasible: SolveStatus.INFEASIBLE,
     highspy.HighsModelStatus.kUnboundedOrInfeasible: SolveStatus.INFEASIBLE,
 }
+
+
+_HEURISTICS = (
+    "mip_heuristic_run_feasibility_jump",
+    "mip_heuristic_run_rens",
+    "mip_heuristic_run_rins",
+    "mip_heuristic_run_root_reduced_cost",
+    "mip_heuristic_run_shifting",
+    "mip_heuristic_run_zi_round",
+)
 
 
 class LocalProblem:
@@ -865,13 +899,21 @@ class LocalProblem:
         self.n_solves = 0
         LocalProblem.n_builds_total += 1
         self._last_cost = self.st.cost.copy()
+        self._last_integ = self.st.integrality.copy()
+        self.lp_dive = bool(params.lp_dive)
 
     def _set_options(self) -> None:
         h, p = self.h, self.params
         h.setOptionValue("output_flag", False)
         h.setOptionValue("threads", 1)
         h.setOptionValue("mip_rel_gap", float(p.mip_rel_gap))
-        h.setOptionValue("presolve", "on" if p.presolve else "off")
+        self._presolve = "on" if p.presolve else "off"
+        self._presolve_now = self._presolve
+        h.setOptionValue("presolve", self._presolve)
+        if not p.highs_heuristics:  # measured: the primal heuristics cost more than they save
+            for name in _HEURISTICS:
+                h.setOptionValue(name, False)
+            h.setOptionValue("mip_heuristic_effort", 0.0)
         tl = float(p.time_limit_s)
         h.setOptionValue("time_limit", tl if math.isfinite(tl) and tl > 0 else _INF)
 
@@ -938,18 +980,206 @@ class LocalProblem:
                 strict=True,
             ):
                 h.changeCoeff(r, c, v)
-            warm = False
-            if warm_start is not None and warm_start.feasible:
-                warm = self._set_warm_start(warm_start, d, data)
-            t_before = h.getRunTime()
-            h.run()
-            self._last_run_s = h.getRunTime() - t_before
+            # fixed binaries (lb == ub) are declared continuous: same feasible set, less MIP work
+            integ = st.integrality.copy()
+            integ[data.col_lb == data.col_ub] = 0
+            ch = np.flatnonzero(integ != self._last_integ).astype(np.int32)
+            if len(ch):
+                h.changeColsIntegrality(len(ch), ch, integ[ch])
+                self._last_integ = integ
+            return self._solve_loaded(d, data, warm_start)
         except Exception as exc:  # noqa: BLE001 - solver trouble is a result, not a crash
             log.warning("HiGHS failed: %s", exc)
             return self._failed(SolveStatus.ERROR, data, str(exc))
         finally:
             self.n_solves += 1
-        return self._result(d, data, warm)
+
+    def _run(self, budget_s: float, relaxation: bool, root: bool = False) -> float:
+        """One HiGHS run within ``budget_s``; returns its run time [s]."""
+        h = self.h
+        h.setOptionValue("solve_relaxation", relaxation)
+        # re-solved LPs: no presolve, so that the simplex hot-starts from the previous basis
+        lp_pre = self.params.lp_presolve or (root and self.params.root_lp_presolve)
+        want = "off" if (relaxation and not lp_pre) else self._presolve
+        if want != self._presolve_now:
+            h.setOptionValue("presolve", want)
+            self._presolve_now = want
+        h.setOptionValue("time_limit", budget_s if math.isfinite(budget_s) else _INF)
+        t0 = h.getRunTime()
+        h.run()
+        return h.getRunTime() - t0
+
+    def _solve_loaded(self, d: dict, data: _Data, warm_start: LocalResult | None) -> LocalResult:
+        """LP dive (bound + rounding incumbent), then the MIP only if the gap is still open.
+
+        1. LP relaxation (binaries in [0, 1]): infeasible => P_i(t) infeasible; else a valid lower
+           bound ``z_lp``.
+        2. Rounding: each free pair/obstacle step takes its side with the largest LP value; the
+           LP with those binaries fixed gives a feasible point ``z_inc`` (if feasible).
+        3. If ``(z_inc - z_lp) / max(1, |z_inc|) <= mip_rel_gap`` the rounded point is optimal
+           within the gap (bound from step 1): done, no branch and bound. Else the MIP is solved
+           with the rounded point (or the shifted previous plan) as its start.
+        The answer depends only on the instance, never on the warm start.
+        """
+        h, p = self.h, self.params
+        tl = float(p.time_limit_s)
+        budget = tl if (math.isfinite(tl) and tl > 0) else math.inf
+        used = 0.0
+        inc_x = None
+        inc_obj = math.inf
+        bound = -math.inf
+        free_b = data.free_cols
+        if self.lp_dive and len(free_b):
+            used += self._run(budget, relaxation=True, root=True)
+            ms = h.getModelStatus()
+            if ms in (
+                highspy.HighsModelStatus.kInfeasible,
+                highspy.HighsModelStatus.kUnboundedOrInfeasible,
+            ):
+                return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, used)
+            if ms == highspy.HighsModelStatus.kOptimal:
+                bound = float(h.getInfo().objective_function_value)
+                x_lp = np.asarray(h.getSolution().col_value)
+                fix_lb, fix_ub = self._round(x_lp, data)
+                h.changeColsBounds(len(free_b), free_b, fix_lb, fix_ub)
+                used += self._run(max(budget - used, 1e-6), relaxation=True)
+                if h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
+                    inc_obj = float(h.getInfo().objective_function_value)
+                    inc_x = np.asarray(h.getSolution().col_value).copy()
+                h.changeColsBounds(len(free_b), free_b, data.col_lb[free_b], data.col_ub[free_b])
+                if inc_x is not None:
+                    gap = (inc_obj - bound) / max(1.0, abs(inc_obj))
+                    if gap <= p.mip_rel_gap:
+                        return self._make(
+                            SolveStatus.OPTIMAL, data, inc_x, inc_obj, max(gap, 0.0), 0, used
+                        )
+        n_lps = 0
+        if self.lp_dive and p.max_bnb_lps > 0 and len(free_b) and math.isfinite(bound):
+            done, inc_x, inc_obj, n_lps, t_bnb = self._bnb(
+                data, x_lp, bound, inc_x, inc_obj, budget - used
+            )
+            used += t_bnb
+            if done and inc_x is not None:
+                gap = min(max((inc_obj - bound) / max(1.0, abs(inc_obj)), 0.0), p.mip_rel_gap)
+                return self._make(SolveStatus.OPTIMAL, data, inc_x, inc_obj, gap, n_lps, used)
+            if done:
+                return self._make(
+                    SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, n_lps, used
+                )
+        warm = False
+        if inc_x is not None:
+            h.setSolution(self._full_solution(inc_x))
+        elif warm_start is not None and warm_start.feasible:
+            warm = self._set_warm_start(warm_start, d, data)
+        remaining = budget - used
+        if remaining <= 0:
+            if inc_x is not None:
+                gap = (inc_obj - bound) / max(1.0, abs(inc_obj))
+                return self._make(SolveStatus.FEASIBLE, data, inc_x, inc_obj, gap, 0, used)
+            return self._make(SolveStatus.TIMEOUT, data, None, math.inf, math.inf, 0, used)
+        used += self._run(remaining, relaxation=False)
+        return self._result_from_mip(data, warm, used, inc_x, inc_obj)
+
+    def _bnb(
+        self,
+        data: _Data,
+        x_root: np.ndarray,
+        z_root: float,
+        inc_x: np.ndarray | None,
+        inc_obj: float,
+        budget_s: float,
+    ) -> tuple[bool, np.ndarray | None, float, int, float]:
+        """Depth-first branch and bound on the disjunctions, HiGHS as the LP solver.
+
+        A node fixes some disjunctions (pair or obstacle step) to one side; its children fix the
+        most undecided free disjunction (smallest largest side value in the node LP) to each of
+        its sides, best LP value first. Since exactly one side holds in every integer point the
+        children partition the node. A node is pruned when its LP is infeasible or its value is
+        within ``mip_rel_gap`` of the incumbent; an LP point whose free binaries are integral is
+        a new incumbent. Returns (finished, x, objective, LPs solved, time); when not finished
+        within ``max_bnb_lps`` LPs or the budget, the caller hands the incumbent to HiGHS MIP.
+        """
+        h, p = self.h, self.params
+        free_b = data.free_cols
+        groups = data.free_groups
+        lb0 = data.col_lb[free_b]
+        ub0 = data.col_ub[free_b]
+        gid, g_start = np.unique(groups, return_index=True)
+        order = np.argsort(groups, kind="stable")
+        members = np.split(order, np.searchsorted(groups[order], gid)[1:])
+        tol_int = 1e-6
+        used = 0.0
+        n_lps = 0
+
+        def cutoff() -> float:
+            if inc_x is None:
+                return math.inf
+            return inc_obj - max(p.mip_rel_gap * abs(inc_obj), 1e-9 * max(1.0, abs(inc_obj)))
+
+        # stack entries: (fixed member index list, parent bound)
+        stack: list[tuple[tuple[int, ...], float, np.ndarray | None]] = [((), z_root, x_root)]
+        finished = True
+        while stack:
+            fixed, parent_z, x_node = stack.pop()
+            if parent_z >= cutoff():
+                continue
+            if x_node is None:
+                if n_lps >= p.max_bnb_lps or used >= budget_s:
+                    finished = False
+                    break
+                lb = lb0.copy()
+                ub = ub0.copy()
+                for gi in fixed:  # gi indexes free_b: that side = 1, its group's others = 0
+                    grp = members[np.searchsorted(gid, groups[gi])]
+                    ub[grp] = 0.0
+                    lb[gi] = ub[gi] = 1.0
+                h.changeColsBounds(len(free_b), free_b, lb, ub)
+                used += self._run(max(budget_s - used, 1e-6), relaxation=True)
+                n_lps += 1
+                if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+                    continue
+                z = float(h.getInfo().objective_function_value)
+                if z >= cutoff():
+                    continue
+                x_node = np.asarray(h.getSolution().col_value).copy()
+            else:
+                z = parent_z
+            bv = x_node[free_b]
+            frac = np.minimum(bv, 1.0 - bv) > tol_int
+            if not frac.any():
+                inc_x, inc_obj = x_node, z
+                continue
+            # most undecided group among those with a fractional member
+            best_g, best_val = None, math.inf
+            for mem in members:
+                if frac[mem].any():
+                    mx = float(bv[mem].max())
+                    if mx < best_val:
+                        best_g, best_val = mem, mx
+            sides = best_g[np.argsort(-bv[best_g], kind="stable")]
+            sides = sides[ub0[sides] > 0.5]
+            for gi in sides[::-1]:  # best side popped first
+                stack.append((fixed + (int(gi),), z, None))
+        h.changeColsBounds(len(free_b), free_b, lb0, ub0)
+        return finished, inc_x, inc_obj, n_lps, used
+
+    def _full_solution(self, x: np.ndarray) -> highspy.HighsSolution:
+        sol = highspy.HighsSolution()
+        sol.col_value = x.tolist()
+        sol.value_valid = True
+        return sol
+
+    def _round(self, x_lp: np.ndarray, data: _Data) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds fixing each free disjunction (pair or obstacle step) to its largest LP side."""
+        free_b = data.free_cols
+        val = np.zeros(len(free_b))
+        groups = data.free_groups  # group id of each free binary (one disjunction)
+        score = x_lp[free_b] + 1e-9 * np.arange(len(free_b))[::-1]
+        order = np.lexsort((-score, groups))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = groups[order][1:] != groups[order][:-1]
+        val[order[first]] = 1.0
+        return val, val.copy()
 
     def _failed(self, status: SolveStatus, data: _Data, model_status: str) -> LocalResult:
         stats = SolverStats(
@@ -957,8 +1187,10 @@ class LocalProblem:
         )
         return LocalResult(status, stats)
 
-    def _result(self, d: dict, data: _Data, warm: bool) -> LocalResult:
-        h, st = self.h, self.st
+    def _result_from_mip(
+        self, data: _Data, warm: bool, used: float, inc_x: np.ndarray | None, inc_obj: float
+    ) -> LocalResult:
+        h = self.h
         ms = h.getModelStatus()
         info = h.getInfo()
         has_sol = int(info.primal_solution_status) == 2
@@ -977,22 +1209,52 @@ class LocalProblem:
             status = SolveStatus.FEASIBLE if has_sol else SolveStatus.TIMEOUT
         else:
             status = SolveStatus.ERROR
-        gap = float(info.mip_gap) if has_sol else math.inf
-        obj = float(info.objective_function_value) if has_sol else math.inf
+        if has_sol and status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
+            x = np.asarray(h.getSolution().col_value)
+            obj = float(info.objective_function_value)
+            gap = float(info.mip_gap)
+        elif status is SolveStatus.TIMEOUT and inc_x is not None:
+            status, x, obj, gap = SolveStatus.FEASIBLE, inc_x, inc_obj, math.inf
+        else:
+            x, obj, gap = None, math.inf, math.inf
+        return self._make(
+            status,
+            data,
+            x,
+            obj,
+            gap,
+            int(info.mip_node_count),
+            used,
+            warm,
+            h.modelStatusToString(ms),
+        )
+
+    def _make(
+        self,
+        status: SolveStatus,
+        data: _Data,
+        x: np.ndarray | None,
+        obj: float,
+        gap: float,
+        nodes: int,
+        used_s: float,
+        warm: bool = False,
+        model_status: str = "",
+    ) -> LocalResult:
+        st = self.st
         stats = SolverStats(
             status=status,
-            solve_time_s=float(self._last_run_s),
-            nodes=int(info.mip_node_count),
+            solve_time_s=float(used_s),
+            nodes=nodes,
             mip_gap=gap,
             objective=obj,
             n_binaries=st.n_binaries,
             n_binaries_free=data.n_free,
             warm_started=warm,
-            model_status=h.modelStatusToString(ms),
+            model_status=model_status or status.value,
         )
-        if status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
+        if x is None or status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
             return LocalResult(status, stats)
-        x = np.asarray(h.getSolution().col_value)
         X = x[st.X]
         U = x[st.U]
         for v, (xs, us) in data.em_states.items():  # exact values of the fixed rollouts
