@@ -50,6 +50,7 @@ __all__ = [
     "collision_pairs",
     "plot_run_trajectories",
     "plot_separation",
+    "separation_figure",
     "plot_mode_timeline",
     "plot_solve_times",
     "write_animation",
@@ -542,7 +543,16 @@ def plot_run_trajectories(run: RunData, path: Path, *, zone_every_s: float = 10.
 
 def plot_separation(run: RunData, path: Path) -> Path:
     """Minimum pairwise separation against time, every pair faintly, the collision distance and
-    twice the protection-zone half-width."""
+    twice the protection-zone half-width (see :func:`separation_figure`)."""
+    fig = separation_figure(run)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def separation_figure(run: RunData):
+    """The figure of :func:`plot_separation`; its line labelled "minimum over pairs" holds
+    (t_s, min over pairs of the distance)."""
     pairs, d = pairwise_separation(run)
     fig, ax = plt.subplots(figsize=(9, 4.5))
     if pairs:
@@ -572,9 +582,7 @@ def plot_separation(run: RunData, path: Path) -> Path:
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 _REASON_STYLE = {
