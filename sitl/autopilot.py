@@ -448,6 +448,8 @@ class Autopilot:
                 sub = 3  # AUTO without sub mode: loiter
             want = px4_mode(main, sub)
             name = next((k for k, v in PX4_MODES.items() if v == want), None)
+            if name is not None and name == self.mode and not self.failsafe:
+                return R_ACCEPTED  # already in that mode: nothing is re-initialised
             if name == "offboard":
                 if not self._stream_ok():
                     log.info("sysid %d: OFFBOARD rejected: no setpoint stream", self.sysid)
@@ -470,6 +472,8 @@ class Autopilot:
         name = next((k for k, v in APM_MODES.items() if v == number), None)
         if name is None:
             return R_FAILED
+        if name == self.mode:
+            return R_ACCEPTED  # ArduPilot: setting the current mode again changes nothing
         self.mode = name
         self.failsafe = False
         if name == "land":

@@ -223,7 +223,7 @@ def test_mavproxy_switches_ardupilot_flavour_to_guided_arms_and_takes_off(tmp_pa
                 f"--master=udp:127.0.0.1:{port}",
                 "--daemon",
                 "--no-state",
-                "--cmd=repeat add 2 mode guided; repeat add 3 arm throttle; repeat add 4 takeoff 4",
+                "--cmd=repeat add 1 mode guided; repeat add 2 arm throttle; repeat add 3 takeoff 4",
             ],
             cwd=tmp_path,
             stdin=subprocess.DEVNULL,

@@ -346,7 +346,10 @@ def test_ardupilot_arming_checks_and_takeoff_rules(apm):
     # COMMAND_INT take-off needs GLOBAL_RELATIVE_ALT
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5, as_int=True, frame=0) == 2
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5, as_int=True, frame=3) == 0
-    c.step(7.0)
+    c.step(1.0)
+    # setting the current mode again (MAVProxy's "repeat add N mode guided") changes nothing
+    assert c.command(mav.MAV_CMD_DO_SET_MODE, 1, APM_MODES["guided"], 0) == 0
+    c.step(6.0)
     assert w.state(1)[0][2] == pytest.approx(-5.0, abs=0.1)
     assert c.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mav.MAV_RESULT_FAILED  # in the air
     assert c.command(mav.MAV_CMD_NAV_LAND) == 0
