@@ -1078,7 +1078,7 @@ class LocalProblem:
                 return self._make(SolveStatus.FEASIBLE, data, inc_x, inc_obj, gap, 0, used)
             return self._make(SolveStatus.TIMEOUT, data, None, math.inf, math.inf, 0, used)
         used += self._run(remaining, relaxation=False)
-        return self._result_from_mip(data, warm, used, inc_x, inc_obj)
+        return self._result_from_mip(data, warm, used, inc_x, inc_obj, bound)
 
     def _bnb(
         self,
@@ -1188,7 +1188,13 @@ class LocalProblem:
         return LocalResult(status, stats)
 
     def _result_from_mip(
-        self, data: _Data, warm: bool, used: float, inc_x: np.ndarray | None, inc_obj: float
+        self,
+        data: _Data,
+        warm: bool,
+        used: float,
+        inc_x: np.ndarray | None,
+        inc_obj: float,
+        bound: float,
     ) -> LocalResult:
         h = self.h
         ms = h.getModelStatus()
@@ -1214,7 +1220,9 @@ class LocalProblem:
             obj = float(info.objective_function_value)
             gap = float(info.mip_gap)
         elif status is SolveStatus.TIMEOUT and inc_x is not None:
-            status, x, obj, gap = SolveStatus.FEASIBLE, inc_x, inc_obj, math.inf
+            gap = max(float(info.mip_dual_bound), bound) if has_sol else bound
+            gap = (inc_obj - gap) / max(1.0, abs(inc_obj)) if math.isfinite(gap) else math.inf
+            status, x, obj = SolveStatus.FEASIBLE, inc_x, inc_obj
         else:
             x, obj, gap = None, math.inf, math.inf
         return self._make(

@@ -89,14 +89,11 @@ def solve_reference(
         b = cp.Variable((N, 2 * n), boolean=True)
         cons += [eps >= 0, eps <= 1]  # (20)(21)
         cons += [cp.sum(b, axis=1) >= 1]
-        for k in range(1, N + 1):
-            for a in range(n):
-                dpos = X[v][k, a] - X[w][k, a]
-                for s, sg in ((2 * a, 1.0), (2 * a + 1, -1.0)):
-                    # (19): 2hw + d_safe - sigma d <= d_safe eps   (when b = 1)
-                    cons.append(
-                        sg * dpos + p.d_safe_m * eps[k - 1] >= c_pair - M_pair * (1 - b[k - 1, s])
-                    )
+        dpos = X[v][1:, :n] - X[w][1:, :n]  # (N, n), k = 1..N
+        slack = p.d_safe_m * cp.reshape(eps, (N, 1), order="C")
+        # (19) with g = 2hw + d_safe - sigma d, active when the side's binary is 1
+        cons.append(dpos + slack >= c_pair - M_pair * (1 - b[:, 0::2]))
+        cons.append(-dpos + slack >= c_pair - M_pair * (1 - b[:, 1::2]))
         obj = obj + p.rho * cp.sum(eps)  # (22)
         if p.right_of_way:
             a_p, s_p = right_of_way_side(ids[v], X0[v], ids[w], X0[w], n)
@@ -110,11 +107,9 @@ def solve_reference(
             b = cp.Variable((N, 2 * n), boolean=True)
             cons += [cp.sum(b, axis=1) >= 1]
             m = p.obstacle_margin_m
-            for k in range(1, N + 1):
-                for a in range(n):
-                    pa = X[v][k, a]
-                    cons.append(pa >= obs[o, 1, a] + m - M_obs * (1 - b[k - 1, 2 * a]))
-                    cons.append(pa <= obs[o, 0, a] - m + M_obs * (1 - b[k - 1, 2 * a + 1]))
+            pos = X[v][1:, :n]
+            cons.append(pos >= obs[o, 1][None, :] + m - M_obs * (1 - b[:, 0::2]))
+            cons.append(pos <= obs[o, 0][None, :] - m + M_obs * (1 - b[:, 1::2]))
 
     ref = d["ref"]
     for v in range(nv):

@@ -44,12 +44,21 @@ def lqr_gain_di(period_s: float, n_axes: int, q_pos=1.0, q_vel=1.0, r=1.0) -> np
     return np.linalg.solve(R + m.B.T @ P @ m.B, m.B.T @ P @ m.A)
 
 
+def _emergency_gain(model, sc: Scenario) -> np.ndarray:
+    """K of (4) from companion.emergency when present, else the same DARE here."""
+    try:
+        from companion.emergency import lqr_gain
+    except ImportError:  # pragma: no cover - emergency.py is another engineer's module
+        e = sc.emergency
+        return lqr_gain_di(sc.model.period_s, model.n_axes, e.q_pos, e.q_vel, e.r)
+    return np.array(lqr_gain(model, sc.emergency))
+
+
 def paper_params(scenario: Scenario | None = None, **overrides) -> LocalProblemParams:
     """LocalProblemParams of the paper preset (planar), with the placeholder Xi_v and zone."""
     sc = scenario or load_scenario(DEFAULT_CONFIG)
     n = sc.model.dimensions
     model = double_integrator(sc.model.period_s, n)
-    e = sc.emergency
     kw = dict(
         model=model,
         horizon=sc.rhc.horizon,
@@ -67,7 +76,7 @@ def paper_params(scenario: Scenario | None = None, **overrides) -> LocalProblemP
         w_formation_flying=sc.rhc.w_formation_flying,
         w_terminal=sc.rhc.w_terminal,
         w_input=sc.rhc.w_input,
-        K_emergency=lqr_gain_di(sc.model.period_s, n, e.q_pos, e.q_vel, e.r),
+        K_emergency=_emergency_gain(model, sc),
         right_of_way=sc.rhc.right_of_way,
         time_limit_s=sc.rhc.time_limit_s,
         mip_rel_gap=sc.rhc.mip_rel_gap,

@@ -1,0 +1,340 @@
+"""Tests of the local MILP P_i(t) (16), (19)-(22): real HiGHS, cvxpy reference, paper numbers."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from companion.config import DEFAULT_CONFIG, load_scenario
+from companion.local_problem import (
+    LocalInput,
+    LocalProblem,
+    LocalProblemCache,
+    SolveStatus,
+    right_of_way_side,
+)
+from companion.local_problem_cvxpy import solve_reference
+from tools.bench_milp import paper_instances, paper_params
+
+N_AX = 2
+PARAMS = paper_params(time_limit_s=float("inf"), mip_rel_gap=0.0)
+HW = PARAMS.zone_half_width_m
+TS = PARAMS.model.period_s
+A, B = PARAMS.model.A, PARAMS.model.B
+
+
+def make_input(
+    x_self,
+    x_nb=(),
+    emergency=None,
+    r_e=None,
+    slot_self=(0.0, 0.0),
+    slot_nb=None,
+    ref0=(0.0, 0.0),
+    ref_vel=(0.0, 0.0),
+    obstacles=(),
+    ids=None,
+    relax=False,
+) -> LocalInput:
+    x_nb = np.asarray(x_nb, dtype=float).reshape(-1, 2 * N_AX)
+    k = x_nb.shape[0]
+    N = PARAMS.horizon
+    ref_vel = np.asarray(ref_vel, dtype=float)
+    ref = np.asarray(ref0, dtype=float) + ref_vel * TS * np.arange(N + 1)[:, None]
+    return LocalInput(
+        x_self=np.asarray(x_self, dtype=float),
+        x_neighbours=x_nb,
+        neighbour_emergency=np.zeros(k, bool) if emergency is None else np.asarray(emergency),
+        neighbour_r_e=np.zeros((k, 2 * N_AX)) if r_e is None else np.asarray(r_e, dtype=float),
+        self_id=1 if ids is None else ids[0],
+        neighbour_ids=tuple(range(2, 2 + k)) if ids is None else tuple(ids[1:]),
+        slot_self_m=np.asarray(slot_self, dtype=float),
+        slot_neighbours_m=np.zeros((k, N_AX)) if slot_nb is None else np.asarray(slot_nb, float),
+        reference_m=ref,
+        reference_velocity_m_s=ref_vel,
+        obstacles=np.asarray(obstacles, dtype=float).reshape(-1, 2, N_AX),
+        relax_xi_v=relax,
+    )
+
+
+def inf_dist(p, q) -> float:
+    """Independent check: Chebyshev distance between two points."""
+    return float(max(abs(p[0] - q[0]), abs(p[1] - q[1])))
+
+
+def lqr_gain_independent() -> np.ndarray:
+    """K of (4) from the config's weights, computed here (not by the code under test)."""
+    e = load_scenario(DEFAULT_CONFIG).emergency
+    Q = np.diag([e.q_pos] * N_AX + [e.q_vel] * N_AX)
+    R = e.r * np.eye(N_AX)
+    P = solve_discrete_are(A, B, Q, R)
+    return np.linalg.inv(R + B.T @ P @ B) @ (B.T @ P @ A)
+
+
+def check_plan_dynamics(res, x0) -> None:
+    """States of the plan follow x+ = A x + B u from the measured state (16e)."""
+    x = np.array(x0, dtype=float)
+    assert np.allclose(res.states_self[0], x, atol=1e-7)
+    for k, u in enumerate(res.inputs_self):
+        x = A @ x + B @ u
+        assert np.allclose(res.states_self[k + 1], x, atol=1e-5)
+    assert np.all(np.abs(res.inputs_self) <= PARAMS.a_nominal_m_s2 + 1e-6)  # (2)
+    assert np.all(np.abs(res.states_self[:, 2:]) <= 1.3 + 1e-6)  # Xi_v (16c)
+
+
+# ----------------------------------------------------------------------------------- scenarios
+
+
+def test_head_on_swap_keeps_zone_separation():
+    """Two vehicles swap places head-on; every plan keeps |p_i - p_j|_inf >= 2 hw (16a)."""
+    cache = LocalProblemCache(PARAMS)
+    K = lqr_gain_independent()
+    xa = np.array([0.0, 0.0, 1.0, 0.0])
+    xb = np.array([10.0, 0.0, -1.0, 0.0])
+    goal_a, goal_b = np.array([10.0, 0.0]), np.array([0.0, 0.0])
+    feasible_steps = 0
+    closest_plan = np.inf
+    r_e = {"a": None, "b": None}
+    for _ in range(110):
+        ra = cache.solve(make_input(xa, [xb], slot_self=goal_a, slot_nb=[goal_b], ids=(1, 2)))
+        rb = cache.solve(make_input(xb, [xa], slot_self=goal_b, slot_nb=[goal_a], ids=(2, 1)))
+        ua = ub = None
+        for res, x0, who in ((ra, xa, "a"), (rb, xb, "b")):
+            if res.feasible:
+                feasible_steps += 1
+                check_plan_dynamics(res, x0)
+                for k in range(1, PARAMS.horizon + 1):
+                    d = inf_dist(res.states_self[k], res.states_neighbours[0, k])
+                    closest_plan = min(closest_plan, d)
+                    assert d >= 2 * HW - 1e-6
+                r_e[who] = None
+                u = res.u0
+            else:  # emergency (18) from the first infeasible time
+                if r_e[who] is None:
+                    r_e[who] = np.concatenate([x0[:2], [0.0, 0.0]])
+                u = -K @ (x0 - r_e[who])
+            if who == "a":
+                ua = u
+            else:
+                ub = u
+        xa, xb = A @ xa + B @ ua, A @ xb + B @ ub
+        assert inf_dist(xa, xb) >= 0.9144  # never a collision in closed loop
+    assert feasible_steps >= 150
+    assert closest_plan < 2 * HW + PARAMS.d_safe_m + 1.0  # they did come close
+    # N = 10 with a_nom = 0.61 m/s^2 cannot see the pay-off of a 4.2 m side step: the pair stops
+    # nose to nose (the paper's dead-lock, case iii; recovery is recovery.py's job)
+    assert xa[0] < xb[0]
+
+
+def test_neighbour_in_emergency_predicted_as_stopping():
+    x_nb = np.array([8.0, 3.0, 0.6, -0.3])
+    r_e = np.array([8.0, 3.0, 0.0, 0.0])  # p(t_e) = now, velocity reference 0 (5)
+    inp = make_input([0.0, 0.0, 0.0, 0.0], [x_nb], emergency=[True], r_e=[r_e])
+    res = LocalProblem(PARAMS, 1, 0).solve(inp)
+    assert res.feasible
+    K = lqr_gain_independent()
+    x = x_nb.copy()
+    pred = res.states_neighbours[0]
+    for k in range(PARAMS.horizon):
+        u = -K @ (x - r_e)
+        assert np.allclose(res.inputs_neighbours[0, k], u, atol=1e-9)
+        x = A @ x + B @ u
+        assert np.allclose(pred[k + 1], x, atol=1e-9)
+    speeds = np.linalg.norm(pred[:, 2:], axis=1)
+    assert speeds[-1] < 0.5 * speeds[0]  # stopping
+    assert np.all(np.max(np.abs(pred[:, :2] - r_e[:2]), axis=1) <= 1.524)  # emergency box (8)
+
+
+def test_infeasible_overlap_and_speed():
+    overl = make_input([0.0, 0.0, 0.0, 0.0], [[1.0, 0.5, 0.0, 0.0]])
+    too_fast = make_input([0.0, 0.0, 1.6, 0.0], [[20.0, 0.0, 0.0, 0.0]])  # outside Xi_v (16c)
+    for inp in (overl, too_fast):
+        res = LocalProblem(PARAMS, 1, 0).solve(inp)
+        assert res.status is SolveStatus.INFEASIBLE
+        assert not res.feasible and res.u0 is None and res.states_self is None
+        assert solve_reference(PARAMS, inp)[0] is SolveStatus.INFEASIBLE
+    # the same fast start is fine with the hybrid speed relaxation (V-A)
+    relaxed = dataclasses.replace(too_fast, relax_xi_v=True)
+    assert LocalProblem(PARAMS, 1, 0).solve(relaxed).feasible
+
+
+def test_tiny_time_limit_never_crashes():
+    insts = paper_instances(12, seed=3)
+    seen = set()
+    for tl in (1e-7, 1e-4, 2e-3):
+        prob = LocalProblem(dataclasses.replace(PARAMS, time_limit_s=tl), 2, 2)
+        for inp in insts:
+            res = prob.solve(inp)
+            seen.add(res.status)
+            assert res.status in (
+                SolveStatus.OPTIMAL,
+                SolveStatus.FEASIBLE,
+                SolveStatus.TIMEOUT,
+                SolveStatus.INFEASIBLE,
+            )
+            if res.status is SolveStatus.FEASIBLE:
+                assert res.u0 is not None and res.stats.mip_gap >= 0.0
+                assert not np.isnan(res.stats.mip_gap)
+            if res.status is SolveStatus.TIMEOUT:
+                assert res.u0 is None and not res.feasible
+    assert SolveStatus.TIMEOUT in seen or SolveStatus.FEASIBLE in seen
+
+
+@pytest.mark.parametrize("lp_dive", [True, False])
+def test_warm_start_same_objective(lp_dive):
+    params = dataclasses.replace(PARAMS, lp_dive=lp_dive)
+    prob = LocalProblem(params, 2, 2)
+    cold_prob = LocalProblem(params, 2, 2)
+    n_cmp = 0
+    any_warm = False
+    for inp in paper_instances(8, seed=5):
+        prev = prob.solve(inp)
+        for _ in range(3):
+            if not prev.feasible:
+                break
+            x_s = A @ inp.x_self + B @ prev.u0
+            x_n = np.array(
+                [
+                    A @ x + B @ u
+                    for x, u in zip(inp.x_neighbours, prev.inputs_neighbours[:, 0], strict=True)
+                ]
+            )
+            inp = dataclasses.replace(
+                inp,
+                x_self=x_s,
+                x_neighbours=x_n,
+                reference_m=inp.reference_m + TS * inp.reference_velocity_m_s,
+            )
+            warm = prob.solve(inp, warm_start=prev)
+            cold = cold_prob.solve(inp)
+            assert warm.status == cold.status
+            if cold.feasible:
+                n_cmp += 1
+                assert warm.objective == pytest.approx(cold.objective, rel=1e-6, abs=1e-7)
+            any_warm |= warm.stats.warm_started
+            prev = cold
+    assert n_cmp >= 5
+    if not lp_dive:
+        assert any_warm  # the MIP start was offered to HiGHS
+
+
+def test_malformed_input_raises():
+    prob = LocalProblem(PARAMS, 1, 0)
+    good = make_input([0.0, 0.0, 0.0, 0.0], [[10.0, 0.0, 0.0, 0.0]])
+    assert prob.solve(good).feasible
+    with pytest.raises(ValueError):
+        prob.solve(dataclasses.replace(good, x_self=np.array([np.nan, 0.0, 0.0, 0.0])))
+    with pytest.raises(ValueError):
+        prob.solve(dataclasses.replace(good, x_neighbours=np.array([[np.inf, 0.0, 0.0, 0.0]])))
+    with pytest.raises(ValueError):
+        prob.solve(dataclasses.replace(good, x_self=np.zeros(3)))
+    with pytest.raises(ValueError):
+        prob.solve(dataclasses.replace(good, reference_m=np.zeros((3, 2))))
+    with pytest.raises(ValueError):
+        prob.solve(dataclasses.replace(good, neighbour_ids=(1,)))  # same as self_id
+    with pytest.raises(ValueError):  # structure mismatch
+        LocalProblem(PARAMS, 2, 0).solve(good)
+
+
+def test_obstacle_avoidance_closed_loop():
+    """Plan and closed loop stay outside the obstacle box enlarged by the margin."""
+    m = PARAMS.obstacle_margin_m
+    box = np.array([[4.0, -0.5], [7.0, 0.5]])  # the straight line to the goal clips its margin
+    prob = LocalProblem(PARAMS, 0, 1)
+    x = np.array([0.0, 2.0, 0.0, 0.0])
+    goal = np.array([12.0, 2.0])
+    went_round = False
+
+    def outside(p) -> bool:
+        return bool(
+            p[0] >= box[1, 0] + m - 1e-6
+            or p[0] <= box[0, 0] - m + 1e-6
+            or p[1] >= box[1, 1] + m - 1e-6
+            or p[1] <= box[0, 1] - m + 1e-6
+        )
+
+    for _ in range(120):
+        res = prob.solve(make_input(x, slot_self=goal, obstacles=[box]))
+        assert res.feasible
+        check_plan_dynamics(res, x)
+        assert all(outside(p) for p in res.states_self[1:, :2])
+        x = A @ x + B @ res.u0
+        assert outside(x[:2])
+        went_round |= x[1] >= box[1, 1] + m - 1e-6 and box[0, 0] - m < x[0] < box[1, 0] + m
+    assert went_round and np.linalg.norm(x[:2] - goal) < 1.0
+
+
+def test_model_built_once_and_reused():
+    cache = LocalProblemCache(PARAMS)
+    p1 = cache.get(2, 2)
+    assert cache.get(2, 2) is p1
+    builds = LocalProblem.n_builds_total
+    insts = paper_instances(10, seed=7)
+    for i, inp in enumerate(insts):
+        em = np.array([i % 2 == 0, i % 3 == 0])
+        inp = dataclasses.replace(inp, neighbour_emergency=em, relax_xi_v=(i % 4 == 0))
+        cache.solve(inp)
+    assert LocalProblem.n_builds_total == builds
+    assert len(cache) == 1 and p1.n_builds == 1 and p1.n_solves == len(insts)
+
+
+def test_right_of_way_rule_symmetric():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        xa, xb = rng.normal(0, 5, 4), rng.normal(0, 5, 4)
+        a1, s1 = right_of_way_side(3, xa, 7, xb, 2)
+        a2, s2 = right_of_way_side(7, xb, 3, xa, 2)
+        assert a1 == a2 and s1 == -s2  # both vehicles agree on the geometry
+
+
+# ----------------------------------------------------------------------- reference cross-check
+
+
+def random_instances(n: int, seed: int) -> list[tuple[LocalInput, bool]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        k = int(rng.integers(0, 3))
+        o = int(rng.integers(0, 3))
+        p = rng.uniform(-7, 7, (k + 1, 2))
+        v = rng.uniform(-1.35, 1.35, (k + 1, 2))
+        x = np.hstack([p, v])
+        em = rng.random(k) < 0.3
+        r_e = np.hstack([p[1:] + rng.normal(0, 0.3, (k, 2)), np.zeros((k, 2))])
+        lo = rng.uniform(-12, 12, (o, 2))
+        obstacles = np.stack([lo, lo + rng.uniform(0.5, 4, (o, 2))], axis=1)
+        inp = make_input(
+            x[0],
+            x[1:],
+            emergency=em,
+            r_e=r_e,
+            slot_self=rng.uniform(-5, 5, 2),
+            slot_nb=rng.uniform(-5, 5, (k, 2)),
+            ref0=rng.uniform(-3, 3, 2),
+            ref_vel=rng.uniform(-0.6, 0.6, 2),
+            obstacles=obstacles,
+            ids=tuple(int(j) for j in rng.permutation(10)[: k + 1] + 1),
+            relax=bool(rng.random() < 0.2),
+        )
+        out.append((inp, bool(rng.random() < 0.7)))
+    return out
+
+
+def test_cross_check_against_cvxpy_reference():
+    cache = LocalProblemCache(PARAMS)
+    cache_no_row = LocalProblemCache(dataclasses.replace(PARAMS, right_of_way=False))
+    n_feas = n_inf = 0
+    for inp, row in random_instances(60, seed=11):
+        params = PARAMS if row else cache_no_row.params
+        res = (cache if row else cache_no_row).solve(inp)
+        status, obj, u0 = solve_reference(params, inp)
+        assert res.status is status, (res.status, status)
+        if status is SolveStatus.OPTIMAL:
+            n_feas += 1
+            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6)
+        else:
+            n_inf += 1
+    assert n_feas >= 15 and n_inf >= 5, (n_feas, n_inf)
