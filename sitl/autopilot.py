@@ -266,24 +266,38 @@ class Autopilot:
         return not bool(self.fleet.landed[self.i])
 
     # ------------------------------------------------------------------ input
-    def handle_datagram(self, data: bytes, now: float) -> list:
+    def new_parser(self):
+        """A MAVLink parser for one more input stream (e.g. a TCP connection)."""
+        p = mavlink.MAVLink(None)
+        p.robust_parsing = True
+        return p
+
+    @staticmethod
+    def _reset(parser) -> None:
+        parser.buf = bytearray()
+        parser.buf_index = 0
+        parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def handle_stream(self, data: bytes, now: float, parser) -> list:
+        """Bytes of a stream (TCP): frames may span calls, so left-over bytes are kept."""
+        return self.handle_datagram(data, now, parser, datagram=False)
+
+    def handle_datagram(self, data: bytes, now: float, parser=None, datagram: bool = True) -> list:
         """Parse one received datagram and act on every message; returns the messages."""
         self.now = now
         c = self.counters
+        rx = self.rx if parser is None else parser
         try:
-            msgs = self.rx.parse_buffer(data) or []
+            msgs = rx.parse_buffer(data) or []
         except Exception as e:  # pymavlink raises on some malformed input; never crash
-            log.warning("sysid %d: unparseable datagram (%s)", self.sysid, e)
+            log.warning("sysid %d: unparseable input (%s)", self.sysid, e)
             msgs = []
             c.rx_bad += 1
-        if self.rx.buf_len() > 0:  # a datagram that ends mid-frame: truncated
+            self._reset(rx)
+        if datagram and rx.buf_len() > 0:  # a datagram that ends mid-frame: truncated
             c.rx_bad += 1
-            log.warning(
-                "sysid %d: truncated frame (%d bytes left over)", self.sysid, self.rx.buf_len()
-            )
-            self.rx.buf = bytearray()
-            self.rx.buf_index = 0
-            self.rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+            log.warning("sysid %d: truncated frame (%d bytes left over)", self.sysid, rx.buf_len())
+            self._reset(rx)
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
@@ -355,6 +369,11 @@ class Autopilot:
                     self.tx.mission_count_encode(
                         m.get_srcSystem(), m.get_srcComponent(), 0, getattr(m, "mission_type", 0)
                     )
+                )
+        elif t == "PING":
+            if m.target_system == 0 and m.target_component == 0:
+                self._send(
+                    self.tx.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent())
                 )
         elif t == "TIMESYNC":
             if m.tc1 == 0:

@@ -40,11 +40,13 @@ __all__ = ["World", "Endpoint", "PacketFaults", "DEFAULT_BASE_PORT", "DEFAULT_TA
 log = logging.getLogger(__name__)
 
 HOST = "127.0.0.1"
+LINKS = ("udpout", "udpin", "tcp")
 DEFAULT_BASE_PORT = {PX4: 14540, ARDUPILOT: 5760}
 PORT_STRIDE = {PX4: 1, ARDUPILOT: 10}
 DEFAULT_TAU_S = 0.1  # used when the config's inner_loop_tau_s is 0 (an ideal plant)
 ACCEL_LIMIT_XY = {PX4: GRAVITY_M_S2 * math.tan(math.radians(45.0)), ARDUPILOT: 5.66}
 PEER_EXPIRY_S = 10.0  # wall seconds of silence after which a learned peer is forgotten
+TCP_MAX_BACKLOG = 1 << 20  # bytes buffered for a slow TCP client before dropping its stream
 
 
 @dataclass(frozen=True)
@@ -66,27 +68,26 @@ class Endpoint:
     @property
     def pymavlink_url(self) -> str:
         """URL for ``mavutil.mavlink_connection``."""
-        return (
-            f"udpin:{HOST}:{self.port}" if self.link == "udpout" else f"udpout:{HOST}:{self.port}"
-        )
+        kind = {"udpout": "udpin", "udpin": "udpout", "tcp": "tcp"}[self.link]
+        return f"{kind}:{HOST}:{self.port}"
 
     @property
     def mavsdk_url(self) -> str:
         """URL for MAVSDK 4.x ``add_any_connection``."""
-        return (
-            f"udpin://{HOST}:{self.port}"
-            if self.link == "udpout"
-            else f"udpout://{HOST}:{self.port}"
-        )
+        kind = {"udpout": "udpin", "udpin": "udpout", "tcp": "tcpout"}[self.link]
+        return f"{kind}://{HOST}:{self.port}"
 
     @property
     def mavproxy_master(self) -> str:
         """``--master=`` value for MAVProxy."""
-        return f"udp:{HOST}:{self.port}" if self.link == "udpout" else f"udpout:{HOST}:{self.port}"
+        kind = {"udpout": "udp", "udpin": "udpout", "tcp": "tcp"}[self.link]
+        return f"{kind}:{HOST}:{self.port}"
 
     @property
     def monitor_url(self) -> str:
         """pymavlink URL of a second link that talks to the emulator's own socket."""
+        if self.link == "tcp":
+            return f"tcp:{HOST}:{self.port}"
         return f"udpout:{HOST}:{self.local_port}"
 
 
@@ -106,9 +107,18 @@ class _Link:
     def __init__(self, link: str, port: int):
         self.link = link
         self.port = port
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        if link == "udpin":
+        self.conns: dict[socket.socket, list] = {}  # tcp: connection -> [parser, out buffer]
+        if link == "tcp":
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.sock.bind((HOST, port))
+            self.sock.listen(4)
+        else:
+            self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        if link == "tcp":
+            self.remote = None
+        elif link == "udpin":
             self.sock.bind((HOST, port))
             self.remote = None
         else:
@@ -146,15 +156,46 @@ class _Link:
     def transmit(self, data: bytes) -> None:
         if self.closed:
             return
+        if self.conns:
+            for conn in list(self.conns):
+                self._tcp_send(conn, data)
         for d in self.dests:
             try:
                 self.sock.sendto(data, d)
             except OSError:
                 self.send_errors += 1
 
+    def _tcp_send(self, conn: socket.socket, data: bytes) -> None:
+        entry = self.conns.get(conn)
+        if entry is None:
+            return
+        out = entry[1]
+        out += data
+        try:
+            sent = conn.send(out)
+            del out[:sent]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.drop_conn(conn)
+            return
+        if len(out) > TCP_MAX_BACKLOG:  # a client that does not read: stop buffering for it
+            self.send_errors += 1
+            del out[:]
+
+    def drop_conn(self, conn: socket.socket) -> None:
+        if self.conns.pop(conn, None) is not None:
+            self.on_drop(conn)
+            conn.close()
+
+    def on_drop(self, conn: socket.socket) -> None:  # replaced by the world
+        pass
+
     def close(self) -> None:
         if not self.closed:
             self.closed = True
+            for conn in list(self.conns):
+                self.drop_conn(conn)
             self.sock.close()
 
 
@@ -215,8 +256,8 @@ class World:
         scheme = scheme or flavour
         if scheme not in FLAVOURS:
             raise ValueError(f"scheme must be one of {FLAVOURS}, got {scheme!r}")
-        if link not in ("udpout", "udpin"):
-            raise ValueError(f"link must be 'udpout' or 'udpin', got {link!r}")
+        if link not in LINKS:
+            raise ValueError(f"link must be one of {LINKS}, got {link!r}")
         self.scenario = scenario
         self.flavour = flavour
         vehicles = scenario.vehicles[: n_vehicles or len(scenario.vehicles)]
@@ -249,8 +290,10 @@ class World:
             for k, vc in enumerate(vehicles):
                 port = base + PORT_STRIDE[scheme] * k
                 ln = _Link(link, port)
+                ln.on_drop = self._unregister
                 self.links.append(ln)
-                self._sel.register(ln.sock, selectors.EVENT_READ, k)
+                kind = "listen" if link == "tcp" else "udp"
+                self._sel.register(ln.sock, selectors.EVENT_READ, (k, kind))
                 ap = Autopilot(flavour, vc.id, k, self.fleet, self.origins[k], self._sender(k))
                 self.autopilots.append(ap)
                 self.endpoints.append(Endpoint(vc.id, k, flavour, link, port, ln.local_port))
@@ -260,7 +303,7 @@ class World:
         self._tick_count = 0
         self.killed = [False] * n
         self.overruns = 0
-        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ access
     @property
@@ -305,10 +348,7 @@ class World:
             return
         self.killed[k] = True
         self.fleet.frozen[k] = True
-        try:
-            self._sel.unregister(self.links[k].sock)
-        except (KeyError, ValueError):
-            pass
+        self._unregister(self.links[k].sock)
         self.links[k].close()
 
     # ------------------------------------------------------------------ clock
@@ -329,8 +369,14 @@ class World:
 
         return send
 
+    def _unregister(self, sock: socket.socket) -> None:
+        try:
+            self._sel.unregister(sock)
+        except (KeyError, ValueError):
+            pass
+
     def poll(self, timeout_s: float = 0.0) -> int:
-        """Handle the datagrams received (waiting up to ``timeout_s``); returns their count."""
+        """Handle the input received (waiting up to ``timeout_s``); returns the reads done."""
         count = 0
         events = self._sel.select(timeout_s)
         if not events:
@@ -338,8 +384,36 @@ class World:
         wall = time.monotonic()
         now = self.time_s
         for key, _ in events:
-            k = key.data
+            k, kind = key.data
             ln = self.links[k]
+            if ln.closed:
+                continue
+            if kind == "listen":
+                try:
+                    conn, addr = ln.sock.accept()
+                except OSError:
+                    continue
+                conn.setblocking(False)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                ln.conns[conn] = [self.autopilots[k].new_parser(), bytearray()]
+                self._sel.register(conn, selectors.EVENT_READ, (k, conn))
+                log.info("tcp %d: client %s:%d connected", ln.port, *addr)
+                continue
+            if kind != "udp":  # a TCP connection
+                conn = kind
+                try:
+                    data = conn.recv(65536)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    data = b""
+                if not data:
+                    ln.drop_conn(conn)
+                    continue
+                count += 1
+                if not self.fleet.frozen[k]:
+                    self.autopilots[k].handle_stream(data, now, ln.conns[conn][0])
+                continue
             for _ in range(256):
                 try:
                     data, addr = ln.sock.recvfrom(65536)
@@ -418,6 +492,27 @@ class World:
         if status_path:
             self.write_status(status_path)
 
+    def start(self, speedup: float = 1.0, status_path: str | None = None) -> None:
+        """Run :meth:`run` in a background thread until :meth:`stop` (do not also call step)."""
+        if getattr(self, "_thread", None) is not None:
+            raise RuntimeError("world already running")
+        self._stop_event = threading.Event()
+        self._thread = threading.Thread(
+            target=self.run,
+            kwargs={"speedup": speedup, "stop": self._stop_event, "status_path": status_path},
+            name="sitl-world",
+            daemon=True,
+        )
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the background thread started by :meth:`start`."""
+        t = getattr(self, "_thread", None)
+        if t is not None:
+            self._stop_event.set()
+            t.join(timeout_s)
+            self._thread = None
+
     # ------------------------------------------------------------------ status
     def status(self) -> dict:
         """Snapshot of every vehicle (JSON-serializable)."""
@@ -454,12 +549,10 @@ class World:
         os.replace(tmp, path)
 
     def close(self) -> None:
-        """Close every socket."""
+        """Stop the background thread if any and close every socket."""
+        self.stop()
         for ln in self.links:
-            try:
-                self._sel.unregister(ln.sock)
-            except (KeyError, ValueError):
-                pass
+            self._unregister(ln.sock)
             ln.close()
         self._sel.close()
 

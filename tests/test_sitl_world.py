@@ -539,3 +539,37 @@ def test_lockstep_world_is_deterministic():
     np.testing.assert_array_equal(a, b)
     c = _scripted_flight(5)
     assert a.shape != c.shape or not np.array_equal(a, c)  # the seed matters (wind, noise)
+
+
+# ----------------------------------------------------------------------------- TCP (ArduPilot-like)
+
+
+def test_tcp_link_ardupilot_like_frames_split_across_segments_and_two_clients():
+    base = _free_base(1, 10)
+    w = World(SCENARIO, "ardupilot", link="tcp", base_port=base, n_vehicles=2)
+    try:
+        ep = w.endpoints[1]
+        assert ep.port == base + 10 and ep.pymavlink_url == f"tcp:127.0.0.1:{base + 10}"
+        conns = [
+            mavutil.mavlink_connection(ep.pymavlink_url, source_system=245 + i) for i in range(2)
+        ]
+        w.step(1.1)
+        for c in conns:
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=2.0)
+            assert hb is not None and hb.get_srcSystem() == 2 and hb.autopilot == 3
+        enc = mav.MAVLink(None, 245, 190)
+        frame = bytes(enc.command_long_encode(2, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0).pack(enc))
+        conns[0].write(frame[:7])  # one frame in two TCP segments
+        w.step(0.02)
+        conns[0].write(frame[7:])
+        w.step(0.05)
+        ack = conns[0].recv_match(type="COMMAND_ACK", blocking=True, timeout=2.0)
+        assert ack is not None and ack.command == 176 and ack.result == 0
+        assert w.autopilot(2).mode == "guided"
+        conns[1].close()  # a client going away does not disturb the other
+        w.step(1.1)
+        assert conns[0].recv_match(type="HEARTBEAT", blocking=True, timeout=2.0).custom_mode == 4
+        assert w.autopilot(2).counters.rx_bad == 0
+        conns[0].close()
+    finally:
+        w.close()

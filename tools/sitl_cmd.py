@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="port scheme (default: flavour)",
     )
-    p.add_argument("--link", choices=("udpout", "udpin"), default="udpout")
+    p.add_argument("--link", choices=("udpout", "udpin", "tcp"), default="udpout")
     p.add_argument(
         "--speedup",
         type=float,
