@@ -124,6 +124,10 @@ class RhcConfig:
     hybrid_speed_relaxation: bool = False
     mip_rel_gap: float = 1e-4
     peer_timeout_s: float = 1.0  # a peer not heard of for longer is a worst-case obstacle
+    deadlock_recovery: bool = True  # Section IV cases ii, iii: companion/recovery.py
+    deadlock_window_s: float = 4.0  # no progress for this long = stuck
+    deadlock_progress_m: float = 0.3  # ... "progress" = slot error reduced by at least this
+    deadlock_turn_timeout_s: float = 20.0  # longest turn of one vehicle in a recovery
 
 
 @dataclass(frozen=True)
@@ -400,6 +404,10 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         hybrid_speed_relaxation=r.boolean("hybrid_speed_relaxation", False),
         mip_rel_gap=r.number("mip_rel_gap", 1e-4, nonneg=True, at_most=1.0),
         peer_timeout_s=r.number("peer_timeout_s", 1.0, positive=True),
+        deadlock_recovery=r.boolean("deadlock_recovery", True),
+        deadlock_window_s=r.number("deadlock_window_s", 4.0, positive=True),
+        deadlock_progress_m=r.number("deadlock_progress", 0.3 / L, positive=True) * L,
+        deadlock_turn_timeout_s=r.number("deadlock_turn_timeout_s", 20.0, positive=True),
     )
     r.finish()
 

@@ -1,0 +1,301 @@
+"""Dead-lock detection and recovery (Section IV, behaviours ii and iii).
+
+The decentralized scheme can stall: all vehicles in emergency (ii), or some in emergency and the
+rest held back by the cost coupling (iii); with a short horizon a vehicle also stalls behind an
+obstacle or a stopped peer right on its way (a local minimum of P_i(t)). The paper's way out is a
+centralized recovery whose feasibility is guaranteed because "the vehicles could fly one after
+the other starting from the outside". This module implements exactly that rule, decentralized:
+
+* **Detection.** Every vehicle keeps, for itself and every peer it hears, the slot error
+  ``|p - (r(t) + s)|`` over time. A vehicle is *stuck* when its error is above
+  ``stuck_error_m`` and has not dropped by ``progress_m`` over the last ``window_s``. A vehicle
+  that finds itself stuck takes the connected cluster of stuck vehicles around it (arcs within
+  ``d_min``): that is the dead-locked set.
+* **Order.** The cluster flies one vehicle at a time, outermost first: by decreasing distance from
+  the cluster's centroid, ties by id. Every member computes the same order from the same shared
+  data (positions and slots), so no extra message is needed.
+* **Turns.** The vehicle whose turn it is proceeds (``MOVE``), the others after it hold
+  (``HOLD``: the emergency controller (4) around where they are, logic state 1, so that everybody
+  predicts them exactly by the ELSE branch of (16)); those before it are released (``NORMAL``).
+  A turn ends when the mover is in its slot, stops progressing, or times out; each member sees
+  that from the mover's broadcast positions.
+* **Detours.** The mover aims at its slot; when the straight way there crosses the zone of a
+  holding vehicle or an (enlarged) obstacle, it aims first at a waypoint beside the blocker on
+  the canonical side (the right of its direction of travel, else the left), which turns the local
+  minimum into a descent direction for the 1-norm cost of P_i(t).
+
+Safety never depends on this module: the mover still solves P_i(t) with every constraint, and
+falls back to its emergency stop when that is infeasible. Recovery only changes *targets* (and
+who holds), so a member that sees the order slightly differently costs time, not separation.
+
+Pure: positions and times in, a directive out.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.graph import segment_hits_box
+
+__all__ = ["Directive", "RecoveryDirective", "DeadlockRecovery", "RecoverySettings"]
+
+
+class Directive(enum.Enum):
+    NORMAL = "normal"
+    HOLD = "hold"
+    MOVE = "move"
+
+
+@dataclass(frozen=True)
+class RecoveryDirective:
+    """What the scheme should do this step.
+
+    ``waypoint_m`` (n_axes,) is set for MOVE when a detour is needed (else the slot is the aim);
+    ``hold_pos_m`` (n_axes,) for HOLD.
+    """
+
+    kind: Directive
+    episode: int = 0
+    order: tuple[int, ...] = ()
+    waypoint_m: np.ndarray | None = None
+    hold_pos_m: np.ndarray | None = None
+
+
+_NORMAL = RecoveryDirective(Directive.NORMAL)
+
+
+@dataclass(frozen=True)
+class RecoverySettings:
+    window_s: float = 4.0
+    progress_m: float = 0.3
+    stuck_error_m: float = 1.0
+    in_slot_m: float = 0.5
+    turn_timeout_s: float = 20.0
+    cooldown_s: float = 2.0
+    clearance_m: float = 0.5
+
+
+class DeadlockRecovery:
+    """Per-vehicle dead-lock monitor and recovery state machine.
+
+    Parameters
+    ----------
+    own_id : int
+    slots_m : mapping id -> ndarray (n_axes,)
+        Formation slots of every vehicle (shared data: the config).
+    reference_start_m, reference_velocity_m_s : ndarray (n_axes,)
+        Formation reference r(t) = start + velocity t.
+    zone_half_width_m : float
+        hw; a holding vehicle blocks the box of half-width 2 hw + d_safe around it.
+    d_safe_m, d_min_m : float
+    obstacles : ndarray, shape (o, 2, n_axes)
+    obstacle_margin_m : float
+    settings : RecoverySettings
+    """
+
+    def __init__(
+        self,
+        own_id: int,
+        slots_m: Mapping[int, np.ndarray],
+        reference_start_m: np.ndarray,
+        reference_velocity_m_s: np.ndarray,
+        zone_half_width_m: float,
+        d_safe_m: float,
+        d_min_m: float,
+        obstacles: np.ndarray,
+        obstacle_margin_m: float,
+        settings: RecoverySettings,
+        period_s: float,
+    ) -> None:
+        self.own_id = own_id
+        self.slots = {k: np.asarray(v, float) for k, v in slots_m.items()}
+        self.r0 = np.asarray(reference_start_m, float)
+        self.rv = np.asarray(reference_velocity_m_s, float)
+        self.hw = zone_half_width_m
+        self.d_safe = d_safe_m
+        self.d_min = d_min_m
+        self.obstacles = obstacles
+        self.obs_margin = obstacle_margin_m
+        self.cfg = settings
+        self.period_s = period_s
+        maxlen = int(np.ceil(settings.window_s / period_s)) + 2
+        self._hist: dict[int, deque[tuple[float, float]]] = {}
+        self._maxlen = maxlen
+        self.episodes = 0
+        self._order: tuple[int, ...] = ()
+        self._turn = 0
+        self._turn_start = 0.0
+        self._turn_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)
+        self._hold_pos: np.ndarray | None = None
+        self._cooldown_until = -np.inf
+
+    # ------------------------------------------------------------------------------ helpers
+
+    def goal(self, vid: int, t_s: float) -> np.ndarray:
+        return self.r0 + self.rv * t_s + self.slots[vid]
+
+    def _record(self, vid: int, t_s: float, err: float) -> None:
+        h = self._hist.setdefault(vid, deque(maxlen=self._maxlen))
+        h.append((t_s, err))
+
+    def _stalled(self, h: deque[tuple[float, float]], t_s: float) -> bool:
+        """No progress of ``progress_m`` over the last window (needs a full window)."""
+        if not h or t_s - h[0][0] < self.cfg.window_s - 1e-9:
+            return False
+        old = [e for (tt, e) in h if tt <= t_s - self.cfg.window_s + 1e-9]
+        if not old:
+            return False
+        now = h[-1][1]
+        return now > self.cfg.stuck_error_m and old[-1] - now < self.cfg.progress_m
+
+    def _cluster(self, stuck: set[int], pos: Mapping[int, np.ndarray]) -> list[int]:
+        todo, seen = [self.own_id], {self.own_id}
+        while todo:
+            a = todo.pop()
+            for b in stuck:
+                if b not in seen and np.linalg.norm(pos[a] - pos[b]) <= self.d_min:
+                    seen.add(b)
+                    todo.append(b)
+        return sorted(seen)
+
+    def order_of(self, members: list[int], pos: Mapping[int, np.ndarray]) -> tuple[int, ...]:
+        """Outermost first: decreasing distance from the centroid, ties by id."""
+        c = np.mean([pos[m] for m in members], axis=0)
+        return tuple(
+            sorted(members, key=lambda m: (-round(float(np.linalg.norm(pos[m] - c)), 6), m))
+        )
+
+    def waypoint(
+        self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
+    ) -> np.ndarray | None:
+        """A point beside the first blocker on the straight way p -> goal, or None."""
+        d = goal - p
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-6:
+            return None
+        d = d / dist
+        n = p.shape[0]
+        boxes = []
+        grow = 2 * self.hw + self.d_safe
+        for h in holders:
+            boxes.append((h - grow, h + grow))
+        for ob in self.obstacles:
+            boxes.append((ob[0][:n] - self.obs_margin, ob[1][:n] + self.obs_margin))
+        first, first_s = None, np.inf
+        for lo, hi in boxes:
+            if np.all(p > lo) and np.all(p < hi):
+                continue  # already inside (overlapping start): nothing to aim around
+            if segment_hits_box(p, goal, lo, hi):
+                s = float(np.dot(0.5 * (lo + hi) - p, d))
+                if 0 <= s < first_s:
+                    first, first_s = (lo, hi), s
+        if first is None:
+            return None
+        lo, hi = first
+        c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        right = np.zeros(n)
+        right[0], right[1] = -d[1], d[0]
+        for side in (right, -right):
+            reach = float(np.sum(np.abs(side[:2]) * half[:2])) + self.cfg.clearance_m
+            wp = c.copy()
+            wp[:2] = c[:2] + side[:2] * reach
+            if not any(np.all(wp > b[0]) and np.all(wp < b[1]) for b in boxes):
+                return wp
+        return None
+
+    @property
+    def order(self) -> tuple[int, ...]:
+        """Order of the running episode (empty when none runs)."""
+        return self._order
+
+    # ------------------------------------------------------------------------------- update
+
+    def update(
+        self,
+        t_s: float,
+        own_pos_m: np.ndarray,
+        peer_pos_m: Mapping[int, np.ndarray],
+    ) -> RecoveryDirective:
+        """Record this step's errors and return the directive for the own vehicle.
+
+        Parameters
+        ----------
+        t_s : float
+        own_pos_m : ndarray (n_axes,)
+        peer_pos_m : mapping id -> ndarray (n_axes,)
+            Fresh positions of the peers heard from (team frame).
+        """
+        pos = {self.own_id: np.asarray(own_pos_m, float)}
+        pos.update({k: np.asarray(v, float) for k, v in peer_pos_m.items() if k in self.slots})
+        for vid, p in pos.items():
+            self._record(vid, t_s, float(np.linalg.norm(p - self.goal(vid, t_s))))
+        for vid in list(self._hist):
+            if vid not in pos:  # not heard of this step: its history is no longer continuous
+                del self._hist[vid]
+
+        if self._order:
+            return self._in_episode(t_s, pos)
+        if t_s < self._cooldown_until:
+            return _NORMAL
+        stuck = {v for v, h in self._hist.items() if self._stalled(h, t_s)}
+        if self.own_id not in stuck:
+            return _NORMAL
+        members = self._cluster(stuck, pos)
+        self.episodes += 1
+        self._order = self.order_of(members, pos)
+        self._turn, self._turn_start = 0, t_s
+        self._turn_hist.clear()
+        self._hold_pos = None
+        return self._in_episode(t_s, pos)
+
+    def _end_episode(self, t_s: float) -> None:
+        self._order = ()
+        self._hold_pos = None
+        self._cooldown_until = t_s + self.cfg.cooldown_s
+        self._hist.clear()  # stuck-ness must be shown anew over a full window
+
+    def _in_episode(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
+        # advance the turn while the mover is done (in its slot, stalled, gone or timed out)
+        while self._turn < len(self._order):
+            mover = self._order[self._turn]
+            if mover not in pos:
+                self._next_turn(t_s)
+                continue
+            err = float(np.linalg.norm(pos[mover] - self.goal(mover, t_s)))
+            self._turn_hist.append((t_s, err))
+            done = (
+                err <= self.cfg.in_slot_m
+                or t_s - self._turn_start > self.cfg.turn_timeout_s
+                or self._stalled(self._turn_hist, t_s)
+            )
+            if not done:
+                break
+            self._next_turn(t_s)
+        if self._turn >= len(self._order):
+            self._end_episode(t_s)
+            return _NORMAL
+        order, mover = self._order, self._order[self._turn]
+        rank = order.index(self.own_id) if self.own_id in order else -1
+        if rank < self._turn:
+            self._hold_pos = None
+            return RecoveryDirective(Directive.NORMAL, self.episodes, order)
+        if rank > self._turn:
+            if self._hold_pos is None:
+                self._hold_pos = pos[self.own_id].copy()
+            return RecoveryDirective(
+                Directive.HOLD, self.episodes, order, hold_pos_m=self._hold_pos
+            )
+        self._hold_pos = None
+        holders = [pos[v] for v in order[self._turn + 1 :] if v in pos]
+        wp = self.waypoint(pos[mover], self.goal(mover, t_s), holders)
+        return RecoveryDirective(Directive.MOVE, self.episodes, order, waypoint_m=wp)
+
+    def _next_turn(self, t_s: float) -> None:
+        self._turn += 1
+        self._turn_start = t_s
+        self._turn_hist.clear()

@@ -1,0 +1,411 @@
+"""The decentralized RHC scheme of Section IV, steps 1-5, for one vehicle.
+
+At time t vehicle i
+
+1. computes its neighbours A(t) by (12) (:mod:`companion.graph`),
+2. solves its local problem P_i(t) (16) with (19)-(22) (:mod:`companion.local_problem`),
+3. if P_i(t) is feasible: logic state 0 and applies u_0 (17),
+4. else (infeasible, solver error, or time-out without a feasible point): logic state 1 and applies
+   the emergency controller g(x, r_e) (18) with r_e = (p(t_e), 0) fixed when the manoeuvre began,
+5. repeats at t+1. It leaves the emergency as soon as P_i(t) is feasible again.
+
+Peers in emergency (logic state 1) are predicted with g from their broadcast r_e (the ELSE branch
+of (16)). A peer whose information is stale (older than the timeout) is not a neighbour any more
+but a worst-case obstacle: the box it can have reached since it was last heard of.
+
+Pure: no clock, no I/O; the caller passes the time and the states. The object keeps only the
+logic state, r_e and the previous plan (the warm start).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.config import Scenario
+from companion.graph import select_neighbours
+from companion.local_problem import (
+    LocalInput,
+    LocalProblemCache,
+    LocalProblemParams,
+    LocalResult,
+    SolveStatus,
+)
+from companion.recovery import DeadlockRecovery, Directive, RecoverySettings
+from companion.sets import SetsDesign, design_sets
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Mode", "StepReason", "PeerInfo", "StepResult", "VehicleScheme", "local_params"]
+
+
+class Mode(enum.IntEnum):
+    """Logic state x_L of Section IV."""
+
+    NOMINAL = 0
+    EMERGENCY = 1
+
+
+class StepReason(enum.Enum):
+    FEASIBLE = "feasible"  # P_i(t) solved (optimal or feasible incumbent)
+    INFEASIBLE = "infeasible"
+    TIMEOUT = "timeout"  # no feasible point by the time limit
+    SOLVER_ERROR = "solver_error"
+    BAD_STATE = "bad_state"  # own state not finite: emergency from the last prediction
+    RECOVERY_HOLD = "recovery_hold"  # holding (emergency controller) while others recover
+
+
+@dataclass(frozen=True)
+class PeerInfo:
+    """What vehicle i knows of a peer, in the team frame, already dead-reckoned to now.
+
+    x : (2 n_axes,) [pos; vel]; r_e_pos_m : (n_axes,) its emergency reference if in emergency.
+    """
+
+    id: int
+    x: np.ndarray
+    emergency: bool = False
+    r_e_pos_m: np.ndarray | None = None
+    stale: bool = False
+    age_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """Outcome of one scheme step for one vehicle."""
+
+    t_s: float
+    u: np.ndarray  # (n_axes,) acceleration to apply [m/s^2, NED]
+    mode: Mode
+    reason: StepReason
+    neighbours: tuple[int, ...]  # peer ids used in P_i(t), nearest first
+    r_e_pos_m: np.ndarray | None  # (n_axes,) emergency reference while in emergency
+    plan: LocalResult | None
+    solve_time_s: float
+    next_pos_m: np.ndarray  # (n_axes,) predicted position one period ahead (broadcast)
+    stale_peers: tuple[int, ...] = ()
+    recovery: str = "normal"  # dead-lock recovery directive (companion/recovery.py)
+    recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
+
+
+def local_params(scenario: Scenario, design: SetsDesign) -> LocalProblemParams:
+    """Parameters of P_i(t) from a scenario and its off-line design (Sections III, V)."""
+    lim, rhc = scenario.limits, scenario.rhc
+    return LocalProblemParams(
+        model=design.model,
+        horizon=rhc.horizon,
+        v_nominal_m_s=lim.v_nominal_m_s,
+        a_nominal_m_s2=lim.a_nominal_m_s2,
+        v_emergency_m_s=lim.v_emergency_m_s,
+        a_emergency_m_s2=lim.a_emergency_m_s2,
+        xi_v_H=design.xi_v.H,
+        xi_v_h=design.xi_v.h,
+        zone_half_width_m=design.zone.half_width_m,
+        # a vehicle's emergency region plus its own size must stay clear of obstacles
+        obstacle_margin_m=lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m,
+        d_safe_m=rhc.d_safe_m,
+        rho=rhc.rho,
+        w_formation_keeping=rhc.w_formation_keeping,
+        w_formation_flying=rhc.w_formation_flying,
+        w_terminal=rhc.w_terminal,
+        w_input=rhc.w_input,
+        K_emergency=design.controller.K,
+        right_of_way=rhc.right_of_way,
+        time_limit_s=rhc.time_limit_s,
+        mip_rel_gap=rhc.mip_rel_gap,
+    )
+
+
+class VehicleScheme:
+    """Steps 1-5 of Section IV for vehicle ``index`` of ``scenario``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    index : int
+        Row of the vehicle in ``scenario.vehicles`` (its slot).
+    design : SetsDesign, optional
+        Off-line design (Xi, Xi_v, K, zone); computed (and cached) when omitted.
+    cache : LocalProblemCache, optional
+        Shared model cache; each vehicle gets its own by default.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        index: int,
+        design: SetsDesign | None = None,
+        cache: LocalProblemCache | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.index = index
+        self.id = scenario.vehicles[index].id
+        self.design = design if design is not None else design_sets(scenario)
+        self.params = local_params(scenario, self.design)
+        self.cache = cache if cache is not None else LocalProblemCache(self.params)
+        self.n_axes = self.design.model.n_axes
+        self.mode = Mode.NOMINAL
+        self.r_e_pos_m: np.ndarray | None = None
+        self._prev: LocalResult | None = None
+        self._prev_neighbours: tuple[int, ...] = ()
+        self._last_good_x: np.ndarray | None = None
+        self._formation_since_s: float | None = None
+        self._slots = {
+            v.id: scenario.formation.slots_m[k][: self.n_axes]
+            for k, v in enumerate(scenario.vehicles)
+        }
+        self._obstacles = np.array(
+            [[ob.min_m[: self.n_axes], ob.max_m[: self.n_axes]] for ob in scenario.obstacles]
+        ).reshape(-1, 2, self.n_axes)
+        self.counters = {r: 0 for r in StepReason}
+        self.recovery: DeadlockRecovery | None = None
+        if scenario.rhc.deadlock_recovery:
+            tol = scenario.sim.formation_tolerance_m
+            self.recovery = DeadlockRecovery(
+                own_id=self.id,
+                slots_m=self._slots,
+                reference_start_m=scenario.formation.reference_start_m[: self.n_axes],
+                reference_velocity_m_s=scenario.formation.reference_velocity_m_s[: self.n_axes],
+                zone_half_width_m=self.params.zone_half_width_m,
+                d_safe_m=scenario.rhc.d_safe_m,
+                d_min_m=scenario.rhc.d_min_m,
+                obstacles=self._obstacles,
+                obstacle_margin_m=self.params.obstacle_margin_m,
+                settings=RecoverySettings(
+                    window_s=scenario.rhc.deadlock_window_s,
+                    progress_m=scenario.rhc.deadlock_progress_m,
+                    stuck_error_m=max(2.0 * tol, 3.0 * scenario.rhc.deadlock_progress_m),
+                    in_slot_m=tol,
+                    turn_timeout_s=scenario.rhc.deadlock_turn_timeout_s,
+                ),
+                period_s=self.design.model.period_s,
+            )
+
+    # ------------------------------------------------------------------------------------ parts
+
+    def _reference(self, t_s: float) -> np.ndarray:
+        """Formation reference r(t + k Ts), k = 0..N, shape (N+1, n_axes)."""
+        f, ts, N = self.scenario.formation, self.design.model.period_s, self.params.horizon
+        k = np.arange(N + 1)[:, None]
+        return f.reference_start_m[: self.n_axes] + f.reference_velocity_m_s[: self.n_axes] * (
+            t_s + k * ts
+        )
+
+    def _stale_obstacle(self, p: PeerInfo) -> np.ndarray:
+        """Box (2, n_axes) that a silent peer may occupy, enlarged so that the obstacle margin of
+        P_i(t) yields the pairwise zone separation 2 hw against any point of its reachable set."""
+        reach = self.scenario.limits.v_emergency_m_s * p.age_s
+        grow = reach + 2.0 * self.params.zone_half_width_m - self.params.obstacle_margin_m
+        c = p.x[: self.n_axes]
+        return np.stack([c - grow, c + grow])
+
+    def _emergency_u(self, x: np.ndarray) -> np.ndarray:
+        r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
+        return self.design.controller.u(x, r_e)
+
+    def _enter_emergency(self, x: np.ndarray) -> None:
+        if self.mode is not Mode.EMERGENCY:
+            self.mode = Mode.EMERGENCY
+            self.r_e_pos_m = np.array(x[: self.n_axes], dtype=float)
+
+    def _in_formation(self, t_s: float, x: np.ndarray, nbrs: Sequence[PeerInfo]) -> bool:
+        ref = self._reference(t_s)[0]
+        tol = self.scenario.sim.formation_tolerance_m
+        if np.max(np.abs(x[: self.n_axes] - ref - self._slots[self.id])) > tol:
+            return False
+        return all(
+            np.max(np.abs(p.x[: self.n_axes] - ref - self._slots[p.id])) <= tol for p in nbrs
+        )
+
+    # ------------------------------------------------------------------------------------- step
+
+    def step(self, t_s: float, x: np.ndarray, peers: Sequence[PeerInfo]) -> StepResult:
+        """One control period.
+
+        Parameters
+        ----------
+        t_s : float
+            Scenario time [s] (the formation reference is r(t_s)).
+        x : ndarray, shape (2 n_axes,)
+            Own state [pos; vel] in the team frame.
+        peers : sequence of PeerInfo
+            Everything known about the other vehicles (any order).
+        """
+        n = self.n_axes
+        x = np.asarray(x, dtype=float)
+        if x.shape != (2 * n,) or not np.all(np.isfinite(x)):
+            return self._bad_state(t_s)
+        self._last_good_x = x.copy()
+
+        # 1) graph (12) over the peers with a usable, fresh state
+        usable = [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
+        stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
+        positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
+        rhc = self.scenario.rhc
+        rows = select_neighbours(
+            0,
+            positions,
+            rhc.d_min_m,
+            rhc.max_neighbours,
+            self._obstacles,
+            rhc.line_of_sight,
+            ids=[self.id] + [p.id for p in usable],
+        )
+        nbrs = [usable[r - 1] for r in rows]
+        nb_ids = tuple(p.id for p in nbrs)
+
+        # dead-lock recovery (Section IV): may make this vehicle hold, or give it a detour
+        directive = None
+        if self.recovery is not None:
+            directive = self.recovery.update(t_s, x[:n], {p.id: p.x[:n] for p in usable})
+            if directive.kind is Directive.HOLD:
+                return self._hold(t_s, x, directive, nb_ids)
+
+        # hybrid speed relaxation (V-A): only while in formation with an unchanged neighbour set
+        relax = False
+        if (
+            rhc.hybrid_speed_relaxation
+            and nb_ids == self._prev_neighbours
+            and self._in_formation(t_s, x, nbrs)
+        ):
+            if self._formation_since_s is None:
+                self._formation_since_s = t_s
+            relax = t_s - self._formation_since_s >= self.scenario.sim.formation_hold_s
+        else:
+            self._formation_since_s = None
+
+        obstacles = self._obstacles
+        if stale:
+            obstacles = np.concatenate(
+                [obstacles, np.stack([self._stale_obstacle(p) for p in stale])]
+            )
+
+        k = len(nbrs)
+        r_e = np.zeros((k, 2 * n))
+        for a, p in enumerate(nbrs):
+            if p.emergency and p.r_e_pos_m is not None:
+                r_e[a, :n] = p.r_e_pos_m[:n]
+            elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
+                r_e[a, :n] = p.x[:n]
+        inp = LocalInput(
+            x_self=x,
+            x_neighbours=np.array([p.x for p in nbrs]).reshape(k, 2 * n),
+            neighbour_emergency=np.array([bool(p.emergency) for p in nbrs], dtype=bool),
+            neighbour_r_e=r_e,
+            self_id=self.id,
+            neighbour_ids=nb_ids,
+            slot_self_m=self._slots[self.id],
+            slot_neighbours_m=np.array([self._slots[p.id] for p in nbrs]).reshape(k, n),
+            reference_m=self._reference(t_s),
+            reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
+            obstacles=obstacles,
+            relax_xi_v=relax,
+        )
+        if directive is not None and directive.waypoint_m is not None:
+            inp = self._detour(inp, directive.waypoint_m, t_s, nbrs)
+        warm = self._prev if nb_ids == self._prev_neighbours else None
+
+        # 2)-4) solve; feasible -> nominal, anything else -> emergency
+        res = self.cache.solve(inp, warm_start=warm)
+        self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
+        if res.feasible:
+            reason = StepReason.FEASIBLE
+            if self.mode is Mode.EMERGENCY:
+                log.info("vehicle %d: P_i(t) feasible again at t=%.2f s", self.id, t_s)
+            self.mode, self.r_e_pos_m = Mode.NOMINAL, None
+            u = np.asarray(res.u0, dtype=float)
+            next_pos = res.states_self[1][:n].copy()
+        else:
+            reason = {
+                SolveStatus.INFEASIBLE: StepReason.INFEASIBLE,
+                SolveStatus.TIMEOUT: StepReason.TIMEOUT,
+            }.get(res.status, StepReason.SOLVER_ERROR)
+            if self.mode is Mode.NOMINAL:
+                log.info("vehicle %d: %s at t=%.2f s -> emergency stop", self.id, reason.value, t_s)
+            self._enter_emergency(x)
+            u = self._emergency_u(x)
+            next_pos = self.design.model.step(x, u)[:n]
+        self.counters[reason] += 1
+        return StepResult(
+            t_s=t_s,
+            u=u,
+            mode=self.mode,
+            reason=reason,
+            neighbours=nb_ids,
+            r_e_pos_m=None if self.r_e_pos_m is None else self.r_e_pos_m.copy(),
+            plan=res,
+            solve_time_s=res.stats.solve_time_s,
+            next_pos_m=next_pos,
+            stale_peers=tuple(p.id for p in stale),
+            recovery="normal" if directive is None else directive.kind.value,
+            recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
+        )
+
+    def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
+        """Aim P_i(t) at a waypoint: a static reference at ``wp`` with the own slot at 0 and the
+        neighbours' slots such that their aims (and the formation-keeping offsets) are unchanged."""
+        from dataclasses import replace
+
+        n = self.n_axes
+        goals = self._reference(t_s)[0][None, :] + inp.slot_neighbours_m
+        return replace(
+            inp,
+            reference_m=np.tile(wp, (self.params.horizon + 1, 1)),
+            reference_velocity_m_s=np.zeros(n),
+            slot_self_m=np.zeros(n),
+            slot_neighbours_m=(goals - wp).reshape(len(nbrs), n),
+        )
+
+    def _hold(self, t_s: float, x: np.ndarray, directive, nb_ids) -> StepResult:
+        """Hold by the emergency controller (logic state 1) while another vehicle recovers."""
+        n = self.n_axes
+        if self.mode is not Mode.EMERGENCY:
+            self.mode = Mode.EMERGENCY
+            self.r_e_pos_m = np.array(directive.hold_pos_m, dtype=float)
+        self._prev = None
+        u = self._emergency_u(x)
+        self.counters[StepReason.RECOVERY_HOLD] += 1
+        return StepResult(
+            t_s=t_s,
+            u=u,
+            mode=self.mode,
+            reason=StepReason.RECOVERY_HOLD,
+            neighbours=nb_ids,
+            r_e_pos_m=self.r_e_pos_m.copy(),
+            plan=None,
+            solve_time_s=0.0,
+            next_pos_m=self.design.model.step(x, u)[:n],
+            recovery=directive.kind.value,
+            recovery_episodes=self.recovery.episodes,
+        )
+
+    def _bad_state(self, t_s: float) -> StepResult:
+        """Own state unusable: continue (or start) the emergency stop from the best estimate."""
+        self.counters[StepReason.BAD_STATE] += 1
+        n = self.n_axes
+        x_est = self._last_good_x
+        if x_est is None:
+            u = np.zeros(n)
+            pos = np.full(n, np.nan)
+        else:
+            self._enter_emergency(x_est)
+            u = self._emergency_u(x_est)
+            x_est = self.design.model.step(x_est, u)
+            self._last_good_x = x_est
+            pos = x_est[:n].copy()
+        self._prev = None
+        return StepResult(
+            t_s=t_s,
+            u=u,
+            mode=Mode.EMERGENCY if x_est is not None else self.mode,
+            reason=StepReason.BAD_STATE,
+            neighbours=(),
+            r_e_pos_m=None if self.r_e_pos_m is None else self.r_e_pos_m.copy(),
+            plan=None,
+            solve_time_s=0.0,
+            next_pos_m=pos,
+        )

@@ -1,0 +1,154 @@
+"""Scheme and in-process team: the collision-avoidance scenarios of issue 3.
+
+Collisions are counted here from the simulated plant trajectories by a distance check written in
+this file, independently of the controller and of companion.team's own summary.
+"""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from companion.scheme import Mode, PeerInfo, StepReason, VehicleScheme
+from companion.team import run_team, summarize
+from tests.scenarios import build
+
+
+def min_pair_distance(run) -> float:
+    """Smallest planar distance between any two vehicles over all plant sub-steps."""
+    P = run.fine_pos_m[:, :, :2]
+    best = np.inf
+    for a, b in itertools.combinations(range(P.shape[1]), 2):
+        best = min(best, float(np.min(np.hypot(*(P[:, a] - P[:, b]).T))))
+    return best
+
+
+def final_slot_errors(run) -> np.ndarray:
+    s = run.scenario
+    ref = s.formation.reference_at(run.t_s[-1])[:2]
+    return np.linalg.norm(run.pos_m[-1, :, :2] - ref - s.formation.slots_m[:, :2], axis=1)
+
+
+def test_two_vehicles_swap_head_on():
+    s = build([[0.0, 0.0], [14.0, 0.0]], [[14.0, 0.0], [0.0, 0.0]], duration_s=45.0)
+    run = run_team(s)
+    d = min_pair_distance(run)
+    assert d > s.protection.collision_distance_m, d
+    # they got past each other and reached their slots
+    assert np.all(final_slot_errors(run) < 0.5), final_slot_errors(run)
+    assert summarize(run)["collisions"] == 0
+
+
+def test_four_vehicles_crossing_at_one_point():
+    r = 12.0
+    starts = [[r, 0.0], [0.0, r], [-r, 0.0], [0.0, -r]]
+    targets = [[-r, 0.0], [0.0, -r], [r, 0.0], [0.0, r]]
+    s = build(starts, targets, duration_s=60.0)
+    run = run_team(s)
+    d = min_pair_distance(run)
+    assert d > s.protection.collision_distance_m, d
+    assert np.all(final_slot_errors(run) < 1.0), final_slot_errors(run)
+
+
+def test_start_inside_each_others_protection_zone_is_emergency_without_collision():
+    # 2.0 m apart: beyond the 0.91 m collision distance but well inside 2 x zone half-width,
+    # and closing at 1 m/s: the local problems are infeasible and both vehicles stop.
+    s = build(
+        [[0.0, 0.0], [2.0, 0.0]],
+        [[10.0, 0.0], [-10.0, 0.0]],
+        velocities=[[0.5, 0.0], [-0.5, 0.0]],
+        duration_s=6.0,
+    )
+    run = run_team(s)
+    assert run.mode[0].tolist() == [1, 1]  # emergency from the first step
+    assert min_pair_distance(run) > s.protection.collision_distance_m
+    # each emergency stop stays inside its emergency region around r_e (8)
+    box = s.limits.emergency_box_m
+    for k in range(2):
+        em = run.mode[:, k] == 1
+        r_e = run.r_e_m[em, k]
+        assert np.all(np.abs(run.pos_m[em, k, :2] - r_e) <= box + 1e-6)
+
+
+def test_neighbour_in_emergency_is_predicted_as_stopping():
+    s = build([[0.0, 0.0], [8.0, 0.0]], [[0.0, 0.0], [8.0, 0.0]], duration_s=1.0)
+    sch = VehicleScheme(s, 0)
+    x1 = np.array([0.0, 0.0, 0.0, 0.0])
+    x2 = np.array([8.0, 0.0, -0.8, 0.0])
+    r_e = np.array([8.0, 0.0])
+    res = sch.step(0.0, x1, [PeerInfo(id=2, x=x2, emergency=True, r_e_pos_m=r_e)])
+    assert res.reason is StepReason.FEASIBLE
+    pred = res.plan.states_neighbours[0]
+    # independent prediction: u = -K (x - r_e) rolled out with the model
+    K, m = sch.design.controller.K, sch.design.model
+    x = x2.copy()
+    ref = np.concatenate([r_e, [0.0, 0.0]])
+    for k in range(pred.shape[0]):
+        np.testing.assert_allclose(pred[k], x, atol=1e-6)
+        x = m.A @ x + m.B @ (-K @ (x - ref))
+    assert np.all(np.abs(pred[:, :2] - r_e) <= s.limits.emergency_box_m + 1e-9)
+
+
+def test_infeasible_step_switches_to_emergency_and_back():
+    s = build([[0.0, 0.0], [3.0, 0.0]], [[0.0, 0.0], [3.0, 0.0]], duration_s=1.0)
+    sch = VehicleScheme(s, 0)
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    close = PeerInfo(id=2, x=np.array([1.5, 0.0, 0.0, 0.0]))
+    r1 = sch.step(0.0, x, [close])
+    assert r1.mode is Mode.EMERGENCY and r1.reason is StepReason.INFEASIBLE
+    np.testing.assert_allclose(r1.r_e_pos_m, x[:2])
+    # emergency input is the LQR law around r_e (4): zero at rest on r_e
+    np.testing.assert_allclose(r1.u, 0.0, atol=1e-12)
+    far = PeerInfo(id=2, x=np.array([30.0, 0.0, 0.0, 0.0]))
+    r2 = sch.step(0.2, x, [far])
+    assert r2.mode is Mode.NOMINAL and r2.reason is StepReason.FEASIBLE
+
+
+def test_time_out_without_feasible_point_means_emergency():
+    s = build(
+        [[0.0, 0.0], [10.0, 0.0], [5.0, 6.0]],
+        [[10.0, 0.0], [0.0, 0.0], [5.0, -6.0]],
+        duration_s=2.0,
+        rhc={"time_limit_s": 1e-6},
+    )
+    run = run_team(s)
+    assert set(r for row in run.reason for r in row) <= {"timeout", "feasible"}
+    assert "timeout" in {r for row in run.reason for r in row}
+    summ = summarize(run)
+    assert summ["deadline_misses"] > 0 and summ["collisions"] == 0
+
+
+def test_nan_state_is_handled_as_emergency():
+    s = build([[0.0, 0.0], [8.0, 0.0]], [[0.0, 0.0], [8.0, 0.0]], duration_s=1.0)
+    sch = VehicleScheme(s, 0)
+    ok = sch.step(0.0, np.array([0.0, 0.0, 0.5, 0.0]), [])
+    assert ok.mode is Mode.NOMINAL
+    bad = sch.step(0.2, np.array([np.nan, 0.0, 0.5, 0.0]), [])
+    assert bad.reason is StepReason.BAD_STATE and bad.mode is Mode.EMERGENCY
+    assert np.all(np.isfinite(bad.u))
+
+
+def test_stale_peer_becomes_an_obstacle_not_a_neighbour():
+    s = build([[0.0, 0.0], [8.0, 0.0]], [[0.0, 0.0], [8.0, 0.0]], duration_s=1.0)
+    sch = VehicleScheme(s, 0)
+    silent = PeerInfo(id=2, x=np.array([8.0, 0.0, 0.0, 0.0]), stale=True, age_s=2.0)
+    res = sch.step(0.0, np.array([0.0, 0.0, 0.0, 0.0]), [silent])
+    assert res.neighbours == () and res.stale_peers == (2,)
+    # the plan keeps out of everything the silent peer can have reached
+    reach = s.limits.v_emergency_m_s * 2.0
+    hw = sch.design.zone.half_width_m
+    if res.plan is not None and res.plan.feasible:
+        gap = 8.0 - reach - 2 * hw - res.plan.states_self[:, 0]
+        assert np.all(gap >= -1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_team_run_is_deterministic_for_a_seed(seed):
+    s = build(
+        [[0.0, 0.0], [10.0, 0.0]],
+        [[10.0, 2.0], [0.0, -2.0]],
+        duration_s=4.0,
+        sim={"position_noise": 0.01, "wind_gust": 0.05},
+    )
+    a, b = run_team(s, seed=seed), run_team(s, seed=seed)
+    np.testing.assert_array_equal(a.fine_pos_m, b.fine_pos_m)
