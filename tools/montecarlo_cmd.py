@@ -275,6 +275,11 @@ def run_campaign(
     fly : callable(scenario, duration_s=...) -> TeamRun, optional
         The flight (default :func:`companion.team.run_team`); a module-level function when
         ``jobs > 1`` (it is pickled to the workers). A seam for variants and fault injection.
+
+    Notes
+    -----
+    Workers start by ``forkserver`` (they must not inherit HiGHS or tqdm threads), so a script
+    calling this with ``jobs > 1`` needs the ``if __name__ == "__main__":`` guard.
     """
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
