@@ -1,0 +1,1041 @@
+"""The companion loop: clock, MAVLink bridge, scheme (DESIGN sections 4, 6, 7).
+
+One companion per vehicle. Every control period it reads its own state from the autopilot
+(LOCAL_NED converted to the team frame through the autopilot's GPS_GLOBAL_ORIGIN/HOME and the
+config's team frame), updates the peer table from the team link, runs one step of the scheme
+(:class:`companion.scheme.VehicleScheme`), sends the setpoint (acceleration only, mask 3135, with
+its own altitude hold for planar plans) and broadcasts its state (UTM_GLOBAL_POSITION every
+period, HEARTBEAT at 1 Hz; sysid = vehicle id, compid 191).
+
+Time is injected (:class:`Clock`): :class:`MonotonicClock` on hardware, :class:`ScaledClock` for a
+SITL run faster than real time, :class:`ManualClock` for a re-run from a tlog. ``now()`` is the
+team time base [s, UTC-like], shared by all companions of a launch.
+
+The per-step computation (message intake, own state, peer list, scheme step, setpoint) lives in
+:class:`StepCore`; the live loop (:class:`CompanionRuntime`) and the re-run from a tlog
+(:func:`rerun_tlog`) call the same code, the message source being a live link or a tlog-backed
+link (STYLE section 1).
+
+Every step is recorded in the tlog as a DEBUG_FLOAT_ARRAY named ``fstep`` (never sent on a link):
+see :data:`STEP_FIELDS` for its layout. ``formation report``/``launch`` read mode and solve time
+from it.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import math
+import os
+import select
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from companion.config import Scenario
+from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
+from companion.sets import SetsDesign, design_sets
+from mavlink_bridge.autopilot import (
+    AutopilotAdapter,
+    AutopilotError,
+    StateUnavailable,
+    make_adapter,
+)
+from mavlink_bridge.connection import Link, mavlink, open_connection
+from mavlink_bridge.geo import GeoOrigin
+from mavlink_bridge.peers import (
+    COMPANION_COMPID,
+    PeerTable,
+    encode_companion_heartbeat,
+    encode_utm_global_position,
+)
+from mavlink_bridge.tlog import TlogWriter
+
+__all__ = [
+    "Clock",
+    "MonotonicClock",
+    "ScaledClock",
+    "ManualClock",
+    "ExitCode",
+    "Phase",
+    "RuntimeOptions",
+    "StepCore",
+    "StepRecord",
+    "CompanionRuntime",
+    "CheckReport",
+    "check_autopilot",
+    "decode_step_record",
+    "STEP_NAME",
+    "STEP_FIELDS",
+    "REASONS",
+]
+
+log = logging.getLogger(__name__)
+
+STEP_NAME = b"fstep"
+REASONS = tuple(StepReason)
+# layout of the DEBUG_FLOAT_ARRAY "fstep" data (float32); time_usec = the step's now [us]
+STEP_FIELDS = {
+    "t_s": 0,  # scheme time k * Ts [s]
+    "mode": 1,  # logic state 0/1
+    "reason": 2,  # index into REASONS
+    "solve_ms": 3,
+    "u": 4,  # 4..6 commanded acceleration (n_axes used, NED) [m/s^2]
+    "pos": 7,  # 7..9 own position used (team frame, n_axes used) [m]
+    "vel": 10,  # 10..12 own velocity used [m/s]
+    "next_pos": 13,  # 13..15
+    "r_e": 16,  # 16..18 (nan when nominal)
+    "n_neighbours": 19,
+    "neighbours": 20,  # 20..27
+    "n_stale": 28,
+    "stale": 29,  # 29..36
+    "late_ms": 37,  # step start - scheduled start [ms, wall]
+    "state_age_s": 38,  # age of the own state used [s, clock]
+    "step": 39,  # k
+}
+_MAX_IDS = 8
+
+
+# ---------------------------------------------------------------------------------------------
+# clocks
+# ---------------------------------------------------------------------------------------------
+class Clock(Protocol):
+    """Time source of the runtime: the team time base [s]."""
+
+    def now(self) -> float:
+        """Current team time [s]."""
+
+    def sleep_until(self, t: float) -> None:
+        """Block until ``now() >= t``."""
+
+    def wall_s(self, dt: float) -> float:
+        """Real seconds that ``dt`` clock seconds take (for bounded waits)."""
+
+
+class ScaledClock:
+    """``now = ref_utc + (monotonic - ref_mono) * speedup``.
+
+    All processes of a launch pass the same ``ref_mono``/``ref_utc`` (CLOCK_MONOTONIC is shared
+    by the processes of one machine), so they share one team time base.
+    """
+
+    def __init__(
+        self,
+        speedup: float = 1.0,
+        ref_mono: float | None = None,
+        ref_utc: float | None = None,
+        *,
+        monotonic: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not speedup > 0 or not math.isfinite(speedup):
+            raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
+        self.speedup = float(speedup)
+        self._mono = monotonic
+        self._sleep = sleep
+        self.ref_mono = monotonic() if ref_mono is None else float(ref_mono)
+        self.ref_utc = time.time() if ref_utc is None else float(ref_utc)
+
+    def now(self) -> float:
+        return self.ref_utc + (self._mono() - self.ref_mono) * self.speedup
+
+    def sleep_until(self, t: float) -> None:
+        while True:
+            rem = t - self.now()
+            if rem <= 0:
+                return
+            self._sleep(self.wall_s(rem))
+
+    def wall_s(self, dt: float) -> float:
+        return max(0.0, dt) / self.speedup
+
+
+class MonotonicClock(ScaledClock):
+    """Real time: UTC at start plus monotonic elapsed time (never jumps with NTP)."""
+
+    def __init__(self) -> None:
+        super().__init__(1.0)
+
+
+class ManualClock:
+    """A clock set by its user (tlog re-run, unit tests): ``sleep_until`` jumps."""
+
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = float(t)
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, float(t))
+
+    def wall_s(self, dt: float) -> float:
+        return 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# outcomes
+# ---------------------------------------------------------------------------------------------
+class ExitCode(enum.IntEnum):
+    """Process exit status of ``formation companion``."""
+
+    OK = 0  # flew the duration, or stopped by SIGINT/SIGTERM after commanding a stop
+    ERROR = 1
+    BAD_ARGS = 2
+    CHECK_FAILED = 3
+    LEFT_CONTROL_MODE = 4  # the autopilot (pilot, failsafe) left OFFBOARD/GUIDED: we stopped
+    AUTOPILOT_LOST = 5  # heartbeat lost and not back in control mode: we stopped
+    STARTUP_FAILED = 6
+
+
+class Phase(enum.Enum):
+    CONNECTING = "connecting"
+    TAKEOFF = "takeoff"
+    STAGING = "staging"  # in control mode, holding / run-up, waiting for t0
+    FLYING = "flying"
+    LINK_LOST = "link_lost"
+    STOPPING = "stopping"
+    DONE = "done"
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """How one companion runs.
+
+    Attributes
+    ----------
+    vehicle_index : int
+        Row in ``scenario.vehicles``.
+    flavour : {"px4", "ardupilot"}
+    setpoint_mode : {"accel", "velaccel"}
+        Acceleration only (mask 3135), or the plan's next velocity with acceleration feed-forward
+        (mask 3079) for stacks that apply accelerations open loop.
+    duration_s : float or None
+        Scheme time to fly after t0, then stop (None: until a signal).
+    run_up_s : float
+        Before t0 the vehicle flies the straight line that reaches its configured initial
+        position at t0 with its configured initial velocity, starting this long before.
+    start_file : str or None
+        JSON ``{"t0_s": team time}`` written by the launcher once every vehicle is ready; without
+        it, t0 = ready + settle_s + run_up_s.
+    settle_s : float
+    status_path : str or None
+        JSON status written at each phase change and at exit.
+    startup_timeout_s : float
+        Bound on heartbeat / state / take-off waits [clock s].
+    heartbeat_lost_s : float
+        Autopilot silence after which the link counts as lost [clock s].
+    max_state_age_s : float
+        Own state older than this is not used (BAD_STATE step).
+    state_lpn_hz : float
+        Requested LOCAL_POSITION_NED rate.
+    stop_s : float
+        Velocity-zero setpoints streamed for this long when stopping [clock s].
+    """
+
+    vehicle_index: int
+    flavour: str = "px4"
+    setpoint_mode: str = "accel"
+    duration_s: float | None = None
+    run_up_s: float = 5.0
+    start_file: str | None = None
+    settle_s: float = 2.0
+    status_path: str | None = None
+    startup_timeout_s: float = 60.0
+    heartbeat_lost_s: float = 2.5
+    max_state_age_s: float = 0.5
+    state_lpn_hz: float = 50.0
+    stop_s: float = 1.0
+    staging_kp: float = 1.0
+    staging_v_max_m_s: float = 2.0
+    ready_tolerance_m: float = 0.3
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """A decoded ``fstep`` record."""
+
+    k: int
+    now_s: float
+    t_s: float
+    mode: int
+    reason: str
+    solve_ms: float
+    u: np.ndarray
+    pos_m: np.ndarray
+    vel_m_s: np.ndarray
+    next_pos_m: np.ndarray
+    r_e_m: np.ndarray
+    neighbours: tuple[int, ...]
+    stale: tuple[int, ...]
+    late_ms: float
+    state_age_s: float
+
+
+def decode_step_record(msg: Any, n_axes: int) -> StepRecord:
+    """DEBUG_FLOAT_ARRAY ``fstep`` -> :class:`StepRecord`."""
+    d = np.asarray(msg.data, dtype=float)
+    f = STEP_FIELDS
+    nn, ns = int(d[f["n_neighbours"]]), int(d[f["n_stale"]])
+    return StepRecord(
+        k=int(round(d[f["step"]])),
+        now_s=int(msg.time_usec) * 1e-6,
+        t_s=float(d[f["t_s"]]),
+        mode=int(d[f["mode"]]),
+        reason=REASONS[int(d[f["reason"]])].value,
+        solve_ms=float(d[f["solve_ms"]]),
+        u=d[f["u"] : f["u"] + n_axes].copy(),
+        pos_m=d[f["pos"] : f["pos"] + n_axes].copy(),
+        vel_m_s=d[f["vel"] : f["vel"] + n_axes].copy(),
+        next_pos_m=d[f["next_pos"] : f["next_pos"] + n_axes].copy(),
+        r_e_m=d[f["r_e"] : f["r_e"] + n_axes].copy(),
+        neighbours=tuple(int(v) for v in d[f["neighbours"] : f["neighbours"] + nn]),
+        stale=tuple(int(v) for v in d[f["stale"] : f["stale"] + ns]),
+        late_ms=float(d[f["late_ms"]]),
+        state_age_s=float(d[f["state_age_s"]]),
+    )
+
+
+def team_origin_of(scenario: Scenario) -> GeoOrigin:
+    tf = scenario.team_frame
+    return GeoOrigin(tf.lat_deg, tf.lon_deg, tf.alt_m)
+
+
+# ---------------------------------------------------------------------------------------------
+# the per-step core (shared by the live loop and the tlog re-run)
+# ---------------------------------------------------------------------------------------------
+class StepCore:
+    """Message intake and one control step for vehicle ``index`` (no sockets, no clock).
+
+    Parameters
+    ----------
+    scenario : Scenario
+    index : int
+        Row of the vehicle in ``scenario.vehicles``.
+    adapter : AutopilotAdapter
+        Holds the own state (its ``process`` is fed every message).
+    design : SetsDesign, optional
+    max_state_age_s : float
+        Own state older than this -> BAD_STATE step (NaN state to the scheme, which keeps or
+        starts its emergency stop).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        index: int,
+        adapter: AutopilotAdapter,
+        design: SetsDesign | None = None,
+        max_state_age_s: float = 0.5,
+    ) -> None:
+        self.scenario = scenario
+        self.index = index
+        self.vehicle = scenario.vehicles[index]
+        self.id = self.vehicle.id
+        self.n = scenario.model.dimensions
+        self.period_s = scenario.model.period_s
+        self.origin = team_origin_of(scenario)
+        self.adapter = adapter
+        self.design = design if design is not None else design_sets(scenario)
+        self.scheme = VehicleScheme(scenario, index, design=self.design)
+        self.peers = PeerTable(scenario.rhc.peer_timeout_s, self.id, self.origin)
+        self.max_state_age_s = max_state_age_s
+        self.z_hold_ned_m = float(self.vehicle.position_m[2])
+        self.bad_state_steps = 0
+        self.consecutive_bad = 0
+        self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
+
+    def reset_plan(self) -> None:
+        """Forget the previous plan (warm start) and the emergency latch: after a link loss
+        nothing computed before it is reused."""
+        self.scheme = VehicleScheme(
+            self.scenario, self.index, design=self.design, cache=self.scheme.cache
+        )
+
+    def feed(self, msg: Any, now_s: float) -> None:
+        """One received message (autopilot or peer) at team time ``now_s``."""
+        self.adapter.process(msg)
+        if msg.get_srcComponent() == COMPANION_COMPID and msg.get_srcSystem() != self.id:
+            self.peers.update(msg, now_s)
+
+    def own_state(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(pos (3,), vel (3,), age_s) in the team frame, or None if unavailable."""
+        try:
+            st = self.adapter.state()
+        except StateUnavailable:
+            return None
+        return st.pos_ned_m, st.vel_ned_m_s, self.adapter.state_age_s()
+
+    def peer_infos(self, now_s: float) -> list[PeerInfo]:
+        n = self.n
+        out = []
+        for p in self.peers.snapshot(now_s):
+            out.append(
+                PeerInfo(
+                    id=p.sysid,
+                    x=np.concatenate([p.pos_ned_m[:n], p.vel_ned_m_s[:n]]),
+                    emergency=p.emergency,
+                    r_e_pos_m=None if p.r_e_pos_ned_m is None else p.r_e_pos_ned_m[:n],
+                    stale=p.stale,
+                    age_s=p.age_s,
+                )
+            )
+        return out
+
+    def step(self, k: int, now_s: float) -> tuple[StepResult, np.ndarray, float]:
+        """Scheme step ``k`` (scheme time k Ts) at team time ``now_s``.
+
+        Returns
+        -------
+        (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
+        """
+        n = self.n
+        st = self.own_state()
+        if st is None or not st[2] <= self.max_state_age_s:
+            x = np.full(2 * n, np.nan)
+            age = math.inf if st is None else st[2]
+            self.bad_state_steps += 1
+            self.consecutive_bad += 1
+        else:
+            x = np.concatenate([st[0][:n], st[1][:n]])
+            age = st[2]
+            self.consecutive_bad = 0
+        res = self.scheme.step(k * self.period_s, x, self.peer_infos(now_s))
+        return res, x, age
+
+    def accel_ned(self, res: StepResult) -> np.ndarray:
+        """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""
+        a = np.zeros(3)
+        a[: self.n] = res.u
+        return a
+
+    def record(
+        self, k: int, now_us: int, res: StepResult, x: np.ndarray, age: float, late_ms: float
+    ) -> Any:
+        """The ``fstep`` DEBUG_FLOAT_ARRAY of one step (packed, ready for the tlog)."""
+        n = self.n
+        d = [math.nan] * 58
+        f = STEP_FIELDS
+        d[f["t_s"]] = res.t_s
+        d[f["mode"]] = int(res.mode)
+        d[f["reason"]] = REASONS.index(res.reason)
+        d[f["solve_ms"]] = 1e3 * res.solve_time_s
+        for j in range(n):
+            d[f["u"] + j] = res.u[j]
+            d[f["pos"] + j] = x[j]
+            d[f["vel"] + j] = x[n + j]
+            d[f["next_pos"] + j] = res.next_pos_m[j]
+            if res.r_e_pos_m is not None:
+                d[f["r_e"] + j] = res.r_e_pos_m[j]
+        nb = res.neighbours[:_MAX_IDS]
+        d[f["n_neighbours"]] = len(nb)
+        for j, i in enumerate(nb):
+            d[f["neighbours"] + j] = i
+        sp = res.stale_peers[:_MAX_IDS]
+        d[f["n_stale"]] = len(sp)
+        for j, i in enumerate(sp):
+            d[f["stale"] + j] = i
+        d[f["late_ms"]] = late_ms
+        d[f["state_age_s"]] = age if math.isfinite(age) else -1.0
+        d[f["step"]] = k
+        msg = self._enc.debug_float_array_encode(now_us, STEP_NAME, k & 0xFFFF, d)
+        msg.pack(self._enc)
+        return msg
+
+
+# ---------------------------------------------------------------------------------------------
+# --check
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CheckReport:
+    """What ``formation companion --check`` found (no arming, no setpoints)."""
+
+    ok: bool
+    lines: tuple[str, ...]
+
+
+def check_autopilot(
+    ap: AutopilotAdapter, clock: Clock, timeout_s: float = 10.0, lpn_hz: float = 50.0
+) -> CheckReport:
+    """Heartbeat, mode, streams and frames of an autopilot, without arming.
+
+    Checks: an autopilot HEARTBEAT (compid 1) and its sysid, autopilot type and current mode;
+    SET_MESSAGE_INTERVAL accepted for LOCAL_POSITION_NED; LOCAL_POSITION_NED arriving (rate
+    measured); a local origin (GPS_GLOBAL_ORIGIN or HOME_POSITION); the team-frame position.
+    """
+    lines: list[str] = []
+    ok = True
+    try:
+        sysid, compid = ap.wait_heartbeat(timeout_s)
+    except AutopilotError as e:
+        return CheckReport(False, (f"FAIL heartbeat: {e}",))
+    hb = ap._hb  # noqa: SLF001 - the adapter keeps the last heartbeat
+    lines.append(
+        f"ok   heartbeat sysid={sysid} compid={compid} autopilot={hb.autopilot} "
+        f"type={hb.type} custom_mode={hb.custom_mode} armed={ap.armed()} "
+        f"in {ap.CONTROL_MODE_NAME}={ap.in_control_mode()}"
+    )
+    if sysid != ap.link.source_system:
+        lines.append(
+            f"WARN autopilot sysid {sysid} != companion sysid {ap.link.source_system} "
+            "(set MAV_SYS_ID / SYSID_THISMAV = vehicle id)"
+        )
+    res = ap.request_streams({"LOCAL_POSITION_NED": lpn_hz, "HEARTBEAT": 1.0})
+    for name, r in res.items():
+        good = not isinstance(r, Exception)
+        lines.append(f"{'ok  ' if good else 'WARN'} stream {name}: {r}")
+    have_origin = ap.request_origin(timeout_s=min(3.0, timeout_s))
+    lines.append(
+        ("ok   local origin " + str(ap.local_origin()))
+        if have_origin
+        else "FAIL no GPS_GLOBAL_ORIGIN / HOME_POSITION"
+    )
+    ok &= have_origin
+    n0 = ap.counters().state_ok
+    t0 = clock.now()
+    r0 = time.monotonic()
+    while clock.now() - t0 < 1.0 and time.monotonic() - r0 < 5.0:
+        ap.pump(0.05)
+    rate = (ap.counters().state_ok - n0) / max(clock.now() - t0, 1e-6)
+    good = rate >= 5.0
+    ok &= good
+    lines.append(
+        f"{'ok  ' if good else 'FAIL'} LOCAL_POSITION_NED (frame LOCAL_NED) at "
+        f"{rate:.1f} Hz; invalid {ap.counters().state_invalid}"
+    )
+    try:
+        st = ap.state()
+        lines.append(
+            f"ok   team-frame position NED {np.round(st.pos_ned_m, 2).tolist()} m, "
+            f"velocity {np.round(st.vel_ned_m_s, 2).tolist()} m/s"
+        )
+    except StateUnavailable as e:
+        ok = False
+        lines.append(f"FAIL state: {e}")
+    lines.append(
+        f"info setpoint timeout of this stack: {ap.SETPOINT_TIMEOUT_S} s; the companion "
+        "streams every control period and brakes on exit"
+    )
+    return CheckReport(ok, tuple(lines))
+
+
+# ---------------------------------------------------------------------------------------------
+# the live loop
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Stats:
+    late_ms: list[float] = field(default_factory=list)
+    first_heartbeat_wall: float | None = None
+    first_setpoint_wall: float | None = None
+    steps: int = 0
+    exit_reason: str = ""
+
+
+class CompanionRuntime:
+    """One companion: start-up, staging, the control loop, faults, shutdown.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    options : RuntimeOptions
+    ap_link, team_link : Link
+        Links to the autopilot and to the team (both with ``source_system`` = vehicle id,
+        compid 191).
+    clock : Clock
+    tlog : TlogWriter, optional
+        Records both links (set on them here) and the step records.
+    design : SetsDesign, optional
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        options: RuntimeOptions,
+        ap_link: Link,
+        team_link: Link,
+        clock: Clock,
+        tlog: TlogWriter | None = None,
+        design: SetsDesign | None = None,
+    ) -> None:
+        self.s = scenario
+        self.o = options
+        self.clock = clock
+        self.ap_link = ap_link
+        self.team_link = team_link
+        self.tlog = tlog
+        if tlog is not None:
+            ap_link.set_tlog(tlog)
+            team_link.set_tlog(tlog)
+        self.origin = team_origin_of(scenario)
+        self.ap = make_adapter(options.flavour, ap_link, self.origin, clock=clock.now)
+        self.core = StepCore(
+            scenario, options.vehicle_index, self.ap, design, options.max_state_age_s
+        )
+        self.id = self.core.id
+        self.n = self.core.n
+        self.period_s = scenario.model.period_s
+        self.phase = Phase.CONNECTING
+        self.stop_requested: str | None = None
+        self.t0: float | None = None
+        self.stats = _Stats()
+        self._last_hb_sent = -math.inf
+        self._last_result: StepResult | None = None
+        self._fds = [f for f in (self._fd(ap_link), self._fd(team_link)) if f is not None]
+        self._control_confirmed = False
+
+    # -- helpers ----------------------------------------------------------------------------
+    @staticmethod
+    def _fd(link: Link) -> int | None:
+        fd = getattr(link.conn, "fd", None)
+        if fd is None and hasattr(link.conn, "port") and hasattr(link.conn.port, "fileno"):
+            fd = link.conn.port.fileno()
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def _set_phase(self, p: Phase, why: str = "") -> None:
+        if p is not self.phase:
+            log.info("vehicle %d: %s -> %s %s", self.id, self.phase.value, p.value, why)
+            self.phase = p
+            self._note(f"{p.value} {why}".strip())
+            self.write_status()
+
+    def _note(self, text: str) -> None:
+        """A STATUSTEXT in the tlog only (what the companion decided and why)."""
+        if self.tlog is None:
+            return
+        enc = self.core._enc  # noqa: SLF001
+        m = enc.statustext_encode(mavlink.MAV_SEVERITY_NOTICE, text.encode()[:50])
+        m.pack(enc)
+        self.tlog.write_msg(m)
+
+    def request_stop(self, why: str) -> None:
+        """Ask the loop to stop (signal handlers call this; safe at any time)."""
+        if self.stop_requested is None:
+            self.stop_requested = why
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum: int, _frame: Any) -> None:
+            self.request_stop(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def pump_until(self, deadline: float, max_wall_s: float = 1.0) -> None:
+        """Read both links (feeding the core) until the clock reaches ``deadline``."""
+        r_end = time.monotonic() + max_wall_s
+        while True:
+            self._drain()
+            rem = deadline - self.clock.now()
+            if rem <= 0 or self.stop_requested or time.monotonic() >= r_end:
+                return
+            wait = min(self.clock.wall_s(rem), 0.05)
+            if self._fds:
+                try:
+                    select.select(self._fds, [], [], wait)
+                except (OSError, ValueError):
+                    self.clock.sleep_until(min(deadline, self.clock.now() + rem))
+            else:
+                self.clock.sleep_until(deadline)
+
+    def _drain(self) -> None:
+        for link in (self.ap_link, self.team_link):
+            for _ in range(1000):
+                m = link.recv(None, 0.0)
+                if m is None:
+                    break
+                self.core.feed(m, self.clock.now())
+        if self.stats.first_heartbeat_wall is None and self.ap._hb is not None:  # noqa: SLF001
+            self.stats.first_heartbeat_wall = time.monotonic()
+
+    def _time_boot_ms(self) -> int:
+        return int(self.clock.now() * 1000) & 0xFFFFFFFF
+
+    def _mark_setpoint(self) -> None:
+        if self.stats.first_setpoint_wall is None:
+            self.stats.first_setpoint_wall = time.monotonic()
+
+    def _send_velocity(self, vel_ned: np.ndarray) -> None:
+        self.ap.send_velocity_accel_setpoint(
+            vel_ned, np.zeros(3), self._time_boot_ms(), z_hold_ned_m=self.core.z_hold_ned_m
+        )
+        self._mark_setpoint()
+
+    def _broadcast(self, now: float) -> None:
+        st = self.core.own_state()
+        if st is None:
+            return
+        pos, vel, _ = st
+        r = self._last_result
+        emergency = r is not None and r.mode is Mode.EMERGENCY
+        nxt = pos.copy()
+        if r is not None:
+            src = r.r_e_pos_m if emergency and r.r_e_pos_m is not None else r.next_pos_m
+            if np.all(np.isfinite(src)):
+                nxt[: self.n] = src
+        try:
+            self.team_link.send(
+                encode_utm_global_position(
+                    self.team_link.mav,
+                    time_utc_us=int(now * 1e6),
+                    sysid=self.id,
+                    origin=self.origin,
+                    pos_ned_m=pos,
+                    vel_ned_m_s=vel,
+                    emergency=emergency,
+                    next_pos_ned_m=nxt,
+                    period_s=self.period_s,
+                )
+            )
+            if now - self._last_hb_sent >= 1.0:
+                self.team_link.send(
+                    encode_companion_heartbeat(self.team_link.mav, emergency=emergency)
+                )
+                self._last_hb_sent = now
+        except (OSError, ValueError) as e:
+            log.warning("vehicle %d: team broadcast failed: %s", self.id, e)
+
+    def status(self) -> dict:
+        lat = np.array(self.stats.late_ms) if self.stats.late_ms else np.zeros(0)
+        c = self.ap.counters()
+        fs = None
+        if self.stats.first_setpoint_wall is not None and self.stats.first_heartbeat_wall:
+            fs = self.stats.first_setpoint_wall - self.stats.first_heartbeat_wall
+        return {
+            "vehicle": self.id,
+            "pid": os.getpid(),
+            "phase": self.phase.value,
+            "exit_reason": self.stats.exit_reason,
+            "t0_s": self.t0,
+            "steps": self.stats.steps,
+            "late_ms": {
+                "p50": float(np.percentile(lat, 50)) if lat.size else None,
+                "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                "max": float(lat.max()) if lat.size else None,
+            },
+            "first_setpoint_after_heartbeat_s": fs,
+            "bad_state_steps": self.core.bad_state_steps,
+            "autopilot": c.__dict__,
+            "team_link": self.team_link.counters().__dict__,
+            "autopilot_link": self.ap_link.counters().__dict__,
+            "peers": self.core.peers.counters().counts,
+            "stale_transitions": self.core.peers.counters().stale_transitions,
+            "scheme": {r.value: n for r, n in self.core.scheme.counters.items()},
+        }
+
+    def write_status(self) -> None:
+        if not self.o.status_path:
+            return
+        tmp = self.o.status_path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(self.status(), fh)
+        os.replace(tmp, self.o.status_path)
+
+    # -- start-up ---------------------------------------------------------------------------
+    def _wait_for(self, pred: Callable[[], bool], timeout_s: float, what: str) -> None:
+        end = self.clock.now() + timeout_s
+        r_end = time.monotonic() + max(timeout_s / getattr(self.clock, "speedup", 1.0), 1) + 5
+        while not pred():
+            if self.stop_requested:
+                raise _Stop(self.stop_requested)
+            if self.clock.now() >= end or time.monotonic() >= r_end:
+                raise _StartupFailed(f"timed out waiting for {what}")
+            self.pump_until(self.clock.now() + 0.05)
+
+    def startup(self) -> None:
+        """Heartbeat, streams, origin, valid state, arm + take-off (unless airborne)."""
+        ap, o = self.ap, self.o
+        self._wait_for(
+            lambda: ap._hb is not None,
+            o.startup_timeout_s,  # noqa: SLF001
+            "the autopilot HEARTBEAT",
+        )
+        ap.wait_heartbeat(1.0)
+        ap.request_streams({"LOCAL_POSITION_NED": o.state_lpn_hz, "HEARTBEAT": 1.0})
+        if not ap.request_origin(timeout_s=2.0):
+            self._wait_for(
+                lambda: ap.local_origin() is not None,
+                o.startup_timeout_s,
+                "GPS_GLOBAL_ORIGIN / HOME_POSITION",
+            )
+        self._wait_for(
+            lambda: (
+                self.core.own_state() is not None and self.core.own_state()[2] < o.max_state_age_s
+            ),
+            o.startup_timeout_s,
+            "a valid LOCAL_POSITION_NED",
+        )
+        pos, _, _ = self.core.own_state()
+        alt_m = -self.core.z_hold_ned_m
+        airborne = ap.armed() and -pos[2] > 0.5 * alt_m
+        if not airborne:
+            self._set_phase(Phase.TAKEOFF)
+            if o.flavour == "ardupilot":
+                ap.set_offboard_mode()  # GUIDED before arming: NAV_TAKEOFF needs it
+                self._wait_for(ap.in_control_mode, 5.0, "GUIDED in the HEARTBEAT")
+            self._command_retry(ap.arm, "arm")
+            self._command_retry(lambda: ap.takeoff(alt_m), "take-off")
+            self._wait_for(
+                lambda: abs(self.core.own_state()[0][2] - self.core.z_hold_ned_m) < 0.5,
+                o.startup_timeout_s,
+                f"take-off to {alt_m:.1f} m",
+            )
+
+    def _command_retry(self, fn: Callable[[], Any], what: str, tries: int = 5) -> None:
+        for i in range(tries):
+            try:
+                fn()
+                return
+            except AutopilotError as e:
+                log.warning("vehicle %d: %s failed (%s), try %d/%d", self.id, what, e, i + 1, tries)
+                if self.stop_requested:
+                    raise _Stop(self.stop_requested) from e
+                self.pump_until(self.clock.now() + 1.0)
+        raise _StartupFailed(f"{what} failed {tries} times")
+
+    # -- staging ----------------------------------------------------------------------------
+    def _staging_ref(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        v = self.core.vehicle
+        n = self.n
+        p0, v0 = np.asarray(v.position_m[:n], float), np.asarray(v.velocity_m_s[:n], float)
+        if self.t0 is None or now < self.t0 - self.o.run_up_s:
+            return p0 - v0 * self.o.run_up_s, np.zeros(n)
+        return p0 + v0 * (now - self.t0), v0
+
+    def _read_start_file(self) -> None:
+        if self.t0 is not None or not self.o.start_file:
+            return
+        try:
+            with open(self.o.start_file, encoding="utf-8") as fh:
+                self.t0 = float(json.load(fh)["t0_s"])
+            log.info("vehicle %d: t0 = %.3f", self.id, self.t0)
+            self.write_status()
+        except (OSError, ValueError, KeyError):
+            pass
+
+    def _staging_setpoint(self, now: float) -> bool:
+        """One staging setpoint; True when at the hold point and slow (ready)."""
+        st = self.core.own_state()
+        n = self.n
+        ref, vref = self._staging_ref(now)
+        if st is None:
+            self.ap.send_velocity_zero(self._time_boot_ms())
+            return False
+        pos, vel, _ = st
+        err = ref - pos[:n]
+        cmd = vref + self.o.staging_kp * err
+        sp = float(np.linalg.norm(cmd))
+        if sp > self.o.staging_v_max_m_s:
+            cmd *= self.o.staging_v_max_m_s / sp
+        v3 = np.zeros(3)
+        v3[:n] = cmd
+        self._send_velocity(v3)
+        return bool(
+            np.max(np.abs(err)) < self.o.ready_tolerance_m and np.linalg.norm(vel[:n] - vref) < 0.2
+        )
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self) -> ExitCode:
+        """Fly; returns the exit code (the tlog is flushed on every path)."""
+        try:
+            return self._run()
+        except _Stop as e:
+            self.stats.exit_reason = f"stopped by {e}"
+            self._stop_vehicle()
+            return ExitCode.OK
+        except _StartupFailed as e:
+            log.error("vehicle %d: start-up failed: %s", self.id, e)
+            self.stats.exit_reason = f"start-up failed: {e}"
+            return ExitCode.STARTUP_FAILED
+        finally:
+            self._set_phase(Phase.DONE, self.stats.exit_reason)
+            self.write_status()
+            if self.tlog is not None:
+                self.tlog.flush()
+
+    def _run(self) -> ExitCode:
+        o, ap = self.o, self.ap
+        self.startup()
+        self._set_phase(Phase.STAGING)
+        ts = self.period_s
+        next_t = self.clock.now()
+        mode_cmd_at: float | None = None
+        ready_since: float | None = None
+        ready_printed = False
+        k_last = -1
+        lost_since: float | None = None
+        while True:
+            self.pump_until(next_t)
+            if self.stop_requested:
+                raise _Stop(self.stop_requested)
+            now = self.clock.now()
+            hb_age = ap.heartbeat_age_s()
+            # -- autopilot link lost / back ------------------------------------------------
+            if hb_age > o.heartbeat_lost_s:
+                if self.phase is not Phase.LINK_LOST:
+                    self._resume_phase = self.phase
+                    lost_since = now
+                    self._set_phase(Phase.LINK_LOST, f"no autopilot heartbeat for {hb_age:.1f} s")
+                ap.send_velocity_zero(self._time_boot_ms())  # harmless if nobody listens
+                next_t = now + ts
+                continue
+            if self.phase is Phase.LINK_LOST:
+                if not ap.in_control_mode():
+                    self.stats.exit_reason = (
+                        f"autopilot back after link loss but not in "
+                        f"{ap.CONTROL_MODE_NAME} (custom_mode "
+                        f"{ap.custom_mode}): not commanding"
+                    )
+                    log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
+                    return ExitCode.AUTOPILOT_LOST
+                st = self.core.own_state()
+                if (
+                    st is None
+                    or st[2] > 2 * ts
+                    or (lost_since is not None and now - st[2] < lost_since)
+                ):
+                    if ap.local_origin() is None:
+                        ap.request_origin(timeout_s=1.0)
+                    ap.send_velocity_zero(self._time_boot_ms())
+                    next_t = now + ts
+                    continue
+                self.core.reset_plan()
+                self._set_phase(self._resume_phase, "autopilot back, fresh state, plan reset")
+            # -- control mode ---------------------------------------------------------------
+            in_ctrl = ap.in_control_mode()
+            if in_ctrl and not self._control_confirmed:
+                self._control_confirmed = True
+                self._note(f"in {ap.CONTROL_MODE_NAME}")
+            if self._control_confirmed and not in_ctrl:
+                self.stats.exit_reason = (
+                    f"autopilot left {ap.CONTROL_MODE_NAME} (custom_mode {ap.custom_mode}, "
+                    f"armed {ap.armed()}): companion stops commanding"
+                )
+                log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
+                self._note(f"left {ap.CONTROL_MODE_NAME}: stop")
+                return ExitCode.LEFT_CONTROL_MODE
+            # -- staging --------------------------------------------------------------------
+            if self.phase is Phase.STAGING:
+                self._read_start_file()
+                ready = self._staging_setpoint(now)
+                self._broadcast(now)
+                if not self._control_confirmed:
+                    if ap.counters().setpoints_sent >= 3 and (
+                        mode_cmd_at is None or now - mode_cmd_at > 3.0
+                    ):
+                        try:
+                            ap.set_offboard_mode()
+                        except AutopilotError as e:
+                            log.warning("vehicle %d: mode switch: %s", self.id, e)
+                        mode_cmd_at = now
+                elif ready:
+                    ready_since = ready_since if ready_since is not None else now
+                    if not ready_printed:
+                        ready_printed = True
+                        self.write_status_ready()
+                        if not o.start_file and self.t0 is None:
+                            self.t0 = now + o.settle_s + o.run_up_s
+                if self.t0 is not None and now >= self.t0 - 1e-9:
+                    self._set_phase(Phase.FLYING)
+                    next_t = self.t0
+                    continue
+                next_t = now + ts
+                continue
+            # -- flying ---------------------------------------------------------------------
+            k = int(round((next_t - self.t0) / ts))
+            if k <= k_last:
+                k = k_last + 1
+            sched = self.t0 + k * ts
+            if now < sched - 1e-6:
+                next_t = sched
+                continue
+            if o.duration_s is not None and k * ts >= o.duration_s - 1e-9:
+                self.stats.exit_reason = f"flew {o.duration_s:g} s"
+                self._stop_vehicle()
+                return ExitCode.OK
+            late = now - sched
+            if late > ts:  # overran one or more periods: skip to the current one
+                k = int(math.floor((now - self.t0) / ts + 1e-9))
+                sched = self.t0 + k * ts
+                late = now - sched
+            now_us = int(now * 1e6)
+            res, x, age = self.core.step(k, now_us * 1e-6)
+            self._last_result = res
+            accel = self.core.accel_ned(res)
+            tb = self._time_boot_ms()
+            if o.setpoint_mode == "velaccel" and np.all(np.isfinite(x)):
+                vel = np.zeros(3)
+                vel[: self.n] = x[self.n :] + res.u * ts
+                ap.send_velocity_accel_setpoint(vel, accel, tb, z_hold_ned_m=self._zh())
+            else:
+                ap.send_accel_setpoint(accel, tb, z_hold_ned_m=self._zh())
+            late_ms = 1e3 * self.clock.wall_s(late)
+            if self.tlog is not None:
+                self.tlog.write_msg(self.core.record(k, now_us, res, x, age, late_ms))
+            self._broadcast(now)
+            self.stats.late_ms.append(late_ms)
+            self.stats.steps += 1
+            k_last = k
+            next_t = self.t0 + (k + 1) * ts
+
+    def _zh(self) -> float | None:
+        return self.core.z_hold_ned_m if self.n == 2 else None
+
+    def write_status_ready(self) -> None:
+        self._note("ready")
+        self.write_status()
+        print(f"companion {self.id}: ready", flush=True)
+
+    def _stop_vehicle(self) -> None:
+        """Brake (velocity zero; ArduPilot would keep the last accel 3 s), then the stack's
+        hold mode. Only while we are the one in control."""
+        self._set_phase(Phase.STOPPING, self.stats.exit_reason)
+        if self.phase is Phase.LINK_LOST or not self._control_confirmed:
+            return
+        end = self.clock.now() + self.o.stop_s
+        r_end = time.monotonic() + 3.0
+        while self.clock.now() < end and time.monotonic() < r_end:
+            try:
+                self.ap.send_velocity_zero(self._time_boot_ms())
+            except (OSError, ValueError, AutopilotError):
+                break
+            self.pump_until(self.clock.now() + min(self.period_s, 0.1), max_wall_s=0.2)
+        try:
+            if self.ap.in_control_mode():
+                self.ap.hold(timeout_s=1.0)
+        except AutopilotError as e:
+            log.warning("vehicle %d: hold mode: %s", self.id, e)
+
+
+class _Stop(Exception):
+    pass
+
+
+class _StartupFailed(Exception):
+    pass
+
+
+def open_runtime(
+    scenario: Scenario,
+    options: RuntimeOptions,
+    *,
+    autopilot_url: str,
+    peers_url: str,
+    clock: Clock,
+    tlog_path: str | None,
+    key: bytes | None = None,
+    design: SetsDesign | None = None,
+) -> CompanionRuntime:
+    """Open both links (signing on the team link when ``key`` is given) and the tlog."""
+    from mavlink_bridge.signing import SigningConfig
+
+    vid = scenario.vehicles[options.vehicle_index].id
+    tlog = TlogWriter(tlog_path, wall_clock=clock.now) if tlog_path else None
+    ap_link = open_connection(autopilot_url, source_system=vid)
+    team_link = open_connection(
+        peers_url, source_system=vid, signing=SigningConfig(key) if key is not None else None
+    )
+    return CompanionRuntime(scenario, options, ap_link, team_link, clock, tlog, design)

@@ -1,0 +1,141 @@
+"""``formation companion CONFIG --vehicle ID``: one companion process next to one autopilot.
+
+Defaults follow the SITL endpoints (vehicle row i of CONFIG): PX4 ``udpin:127.0.0.1:14540+i``,
+ArduPilot ``udpin:127.0.0.1:5760+10i``; team link ``udpout:127.0.0.1:14640+i`` (the radio hub of
+``formation launch``). On hardware pass ``--autopilot /dev/ttyUSB0,921600`` (or the mavlink-router
+port) and ``--peers udpbcast:<mesh broadcast>:14550`` (docs/DEPLOYMENT.md). Run ``--check`` first.
+
+Exit status: 0 flew the duration or stopped on SIGINT/SIGTERM after commanding a stop; 3 --check
+failed; 4 the autopilot left OFFBOARD/GUIDED (the companion stopped commanding); 5 autopilot lost
+and not back in control mode; 6 start-up failed; 2 bad arguments or config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+
+TEAM_BASE_PORT = 14640
+AP_BASE = {"px4": (14540, 1), "ardupilot": (5760, 10)}
+
+
+def default_autopilot_url(flavour: str, index: int) -> str:
+    base, stride = AP_BASE[flavour]
+    return f"udpin:127.0.0.1:{base + stride * index}"
+
+
+def default_peers_url(index: int, base: int = TEAM_BASE_PORT) -> str:
+    return f"udpout:127.0.0.1:{base + index}"
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="formation companion", description=__doc__.split("\n\n")[0])
+    p.add_argument("config", help="scenario TOML")
+    p.add_argument("--vehicle", type=int, required=True, help="vehicle id (= MAVLink sysid)")
+    p.add_argument("--autopilot", default=None, help="pymavlink URL of the autopilot")
+    p.add_argument("--peers", default=None, help="pymavlink URL of the team link")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--key", default=None, help="team signing key file (MAVLink 2 signing)")
+    p.add_argument("--tlog", default=None, help="tlog to write (default: vehicle_<id>.tlog)")
+    p.add_argument("--check", action="store_true", help="check the autopilot and exit (no arming)")
+    p.add_argument("--speedup", type=float, default=1.0, help="clock speed-up (SITL)")
+    p.add_argument("--clock-ref", default=None, help="MONO:UTC shared team clock reference")
+    p.add_argument("--duration", type=float, default=None, help="scheme seconds to fly, then stop")
+    p.add_argument("--start-file", default=None, help="JSON {t0_s} written by the launcher")
+    p.add_argument("--status", default=None, help="JSON status file")
+    p.add_argument("--run-up", type=float, default=5.0, help="run-up before t0 [s]")
+    p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
+    p.add_argument("--log-level", default="WARNING")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper(), logging.WARNING),
+        format="%(asctime)s companion %(name)s %(levelname)s %(message)s",
+    )
+    from companion.config import ConfigError, load_scenario
+    from companion.runtime import (
+        ExitCode,
+        RuntimeOptions,
+        ScaledClock,
+        check_autopilot,
+        make_adapter,
+        open_connection,
+        open_runtime,
+        team_origin_of,
+    )
+    from mavlink_bridge.connection import ConnectionError_
+    from mavlink_bridge.signing import SigningKeyError, load_key
+
+    try:
+        scenario = load_scenario(args.config)
+    except ConfigError as e:
+        print(f"formation companion: {e}", file=sys.stderr)
+        return ExitCode.BAD_ARGS
+    ids = [v.id for v in scenario.vehicles]
+    if args.vehicle not in ids:
+        print(
+            f"formation companion: vehicle {args.vehicle} not in {args.config} (ids {ids})",
+            file=sys.stderr,
+        )
+        return ExitCode.BAD_ARGS
+    index = ids.index(args.vehicle)
+    if not (args.speedup > 0 and math.isfinite(args.speedup)):
+        print("formation companion: --speedup must be a finite number > 0", file=sys.stderr)
+        return ExitCode.BAD_ARGS
+    ref_mono = ref_utc = None
+    if args.clock_ref:
+        try:
+            a, b = args.clock_ref.split(":")
+            ref_mono, ref_utc = float(a), float(b)
+        except ValueError:
+            print("formation companion: --clock-ref must be MONO:UTC", file=sys.stderr)
+            return ExitCode.BAD_ARGS
+    clock = ScaledClock(args.speedup, ref_mono, ref_utc)
+    ap_url = args.autopilot or default_autopilot_url(args.flavour, index)
+    try:
+        if args.check:
+            link = open_connection(ap_url, source_system=args.vehicle)
+            ap = make_adapter(args.flavour, link, team_origin_of(scenario), clock=clock.now)
+            rep = check_autopilot(ap, clock)
+            for line in rep.lines:
+                print(line)
+            print("check: OK" if rep.ok else "check: FAILED")
+            link.close()
+            return ExitCode.OK if rep.ok else ExitCode.CHECK_FAILED
+        key = load_key(args.key) if args.key else None
+        rt = open_runtime(
+            scenario,
+            RuntimeOptions(
+                vehicle_index=index,
+                flavour=args.flavour,
+                setpoint_mode=args.setpoint,
+                duration_s=args.duration,
+                run_up_s=args.run_up,
+                start_file=args.start_file,
+                status_path=args.status,
+            ),
+            autopilot_url=ap_url,
+            peers_url=args.peers or default_peers_url(index),
+            clock=clock,
+            tlog_path=args.tlog or f"vehicle_{args.vehicle}.tlog",
+            key=key,
+        )
+    except (ConnectionError_, SigningKeyError, OSError) as e:
+        print(f"formation companion: {e}", file=sys.stderr)
+        return ExitCode.BAD_ARGS
+    rt.install_signal_handlers()
+    code = rt.run()
+    if rt.stats.exit_reason:
+        print(f"companion {args.vehicle}: {rt.stats.exit_reason}", file=sys.stderr)
+    if rt.tlog is not None:
+        rt.tlog.close()
+    return int(code)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
