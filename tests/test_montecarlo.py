@@ -147,3 +147,25 @@ def test_options_reach_the_runs(tmp_path):
     assert len(s.obstacles) == 2 and s.model.inner_loop_tau_s == pytest.approx(0.05)
     agg = run_campaign(BASE, 1, 9, 1, tmp_path, DUR, o, progress=False, plot=False)
     assert tuple(agg["randomize_options"]["n_obstacles"]) == (2, 2)
+
+
+def fly_with_overlapping_start(scenario, duration_s=None):
+    """The real flight, but run 0 starts vehicle 2 0.3 m from vehicle 1 (inside the collision
+    distance): the real separation check must flag it and the campaign must count it."""
+    init = None
+    if scenario.name.endswith("_mc0"):
+        n = scenario.model.dimensions
+        init = np.array([np.r_[v.position_m[:n], v.velocity_m_s[:n]] for v in scenario.vehicles])
+        init[1, :n] = init[0, :n] + 0.3 / np.sqrt(n)
+    return run_team(scenario, duration_s=duration_s, initial_states=init)
+
+
+def test_a_collided_run_is_counted(tmp_path):
+    agg = run_campaign(
+        BASE, 2, 1, 1, tmp_path, DUR, progress=False, plot=True, fly=fly_with_overlapping_start
+    )
+    assert agg["runs_with_collision"] >= 1
+    assert 0 in [c["run"] for c in agg["collided_runs"]]
+    assert agg["min_separation_m"]["min"] < BASE.protection.collision_distance_m
+    s0 = json.loads((tmp_path / "runs" / "0" / "summary.json").read_text())
+    assert s0["collisions"] >= 1 and [1, 2] in s0["collision_pairs"]

@@ -145,3 +145,26 @@ def test_bad_options_are_named_errors():
         RandomizeOptions(peer_loss=(0.5, 0.1))
     with pytest.raises(ValueError, match="slot_assignment"):
         RandomizeOptions(slot_assignment="by-id")
+
+
+def _three_d_base():
+    import copy
+    import tomllib
+
+    d = copy.deepcopy(tomllib.loads(DEFAULT_CONFIG.read_text()))
+    d["model"]["dimensions"] = 3
+    for v in d["vehicles"]:
+        v["position"] = v["position"] + [-33.0]
+        v["velocity"] = v["velocity"] + [0.0]
+    d["formation"]["reference_start"] = [0.0, 0.0, -33.0]
+    d["formation"]["reference_velocity"] = d["formation"]["reference_velocity"] + [0.0]
+    d["formation"]["slots"] = [s + [0.0] for s in d["formation"]["slots"]]
+    for o in d["obstacles"]:
+        o["min"], o["max"] = o["min"] + [-100.0], o["max"] + [0.0]
+    return parse_scenario(d, "<3d>")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_three_dimensional_scenarios_pass_every_rule(seed):
+    base = _three_d_base()
+    _check(base, randomize(base, np.random.default_rng(seed)))
