@@ -651,6 +651,9 @@ class Autopilot:
         vel = np.array([m.vx, m.vy, m.vz], dtype=float)
         acc = np.array([m.afx, m.afy, m.afz], dtype=float)
         if self.px4:
+            if self.param("MAV_FWDEXTSP") == 0:  # external setpoints not forwarded
+                self.counters.setpoints_ignored += 1
+                return
             if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
                 self._reject(f"coordinate frame {frame} unsupported")
                 return

@@ -159,10 +159,10 @@ def test_mavsdk_flies_px4_flavour_offboard_acceleration_and_matches_the_lagged_m
             mon.close()
         assert emu.stop() == 0
     # MAVSDK saw the vehicle as a real PX4: health, armed, in the air, OFFBOARD kept by its watchdog
-    assert res["health"] == {"global": True, "home": True, "armable": True, "local": True}
+    assert res["health"] == {"global": True, "home": True, "armable": True, "local": True}, res
     assert res["position"][0] == pytest.approx(47.397742, abs=1e-5)
     assert res["in_air"] and res["offboard_active"] and res["offboard_active_end"]
-    assert res["flight_mode"] == "OFFBOARD" and res["flight_mode_after_stop"] == "HOLD"
+    assert res["flight_mode"] == "OFFBOARD" and res["flight_mode_after_stop"] == "HOLD", res
     assert res["after_takeoff_down_m"] == pytest.approx(-3.0, abs=0.15)
 
     # 1) the emulator's physics equals model (1) with the lag, driven by the commands it echoed
@@ -185,7 +185,9 @@ def test_mavsdk_flies_px4_flavour_offboard_acceleration_and_matches_the_lagged_m
         predicted[t] = x[0]
     errs = [abs(predicted[m.time_boot_ms] - m.x) for m in lpos if m.time_boot_ms in predicted]
     assert len(errs) > 400
-    assert max(errs) < 0.005  # [m] float32 telemetry and the 10 ms tick are all that differ
+    missing = [t for t in predicted if t not in echo]
+    # [m] float32 telemetry and the 10 ms tick are all that differ
+    assert max(errs) < 0.005, (max(errs), len(missing))
 
     # 2) the echoed commands are MAVSDK's sequence: +1 then -1 m/s^2, about 2 s each (wall time)
     runs = []

@@ -573,3 +573,24 @@ def test_tcp_link_ardupilot_like_frames_split_across_segments_and_two_clients():
         conns[0].close()
     finally:
         w.close()
+
+
+def test_airborne_start_cruises_at_the_config_state_until_a_client_takes_over():
+    w = _world("ardupilot", n=2, airborne=True)
+    try:
+        c = Client(w, 1)
+        vc = SCENARIO.vehicles[1]
+        p, v = w.state(vc.id)
+        assert p[2] == pytest.approx(vc.position_m[2]) and p[2] < -5.0
+        np.testing.assert_allclose(v, vc.velocity_m_s)
+        msgs = c.step(1.0)
+        gp = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+        assert gp.relative_alt == pytest.approx(-vc.position_m[2] * 1000, abs=2)
+        assert gp.vx == pytest.approx(vc.velocity_m_s[0] * 100, abs=1)
+        hb = [m for m in msgs if m.get_type() == "HEARTBEAT"][-1]
+        assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 4
+        c.setpoint(mask=VEL_ONLY, vel=(0.0, 1.0, 0.0))
+        c.step(3.0)
+        np.testing.assert_allclose(w.state(vc.id)[1], [0.0, 1.0, 0.0], atol=1e-3)
+    finally:
+        w.close()

@@ -103,9 +103,12 @@ async def run(url: str, alt_m: float) -> dict:
     fm = await tel.flight_mode()
     out["flight_mode"] = _mode_name(fm)
     await offboard.stop()
-    await asyncio.sleep(0.5)
-    fm = await tel.flight_mode()
-    out["flight_mode_after_stop"] = _mode_name(fm)
+    t_end = time.monotonic() + 3.0  # the mode shows in the next HEARTBEAT (1 Hz)
+    while time.monotonic() < t_end:
+        out["flight_mode_after_stop"] = _mode_name(await tel.flight_mode())
+        if out["flight_mode_after_stop"] != "OFFBOARD":
+            break
+        await asyncio.sleep(0.1)
     out["ok"] = True
     return out
 
