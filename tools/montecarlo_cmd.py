@@ -208,6 +208,7 @@ def plot_campaign(records: list[dict], agg: dict, path: Path) -> Path:
     if agg["min_separation_m"]["p5"] is not None:
         a1.axvline(agg["min_separation_m"]["p5"], color="C1", ls="--", label="p5")
     a1.set_xlim(left=0)
+    a1.yaxis.get_major_locator().set_params(integer=True)
     a1.set_xlabel("minimum separation over the run [m]")
     a1.set_ylabel("runs")
     a1.set_title(
@@ -217,7 +218,9 @@ def plot_campaign(records: list[dict], agg: dict, path: Path) -> Path:
     a1.legend(fontsize=8)
     ev = np.array([r["emergency_events"] for r in ok], int)
     if ev.size:
-        a2.hist(ev, bins=np.arange(ev.max() + 2) - 0.5, color="C3", alpha=0.8)
+        bins = np.arange(ev.max() + 2) - 0.5 if ev.max() <= 30 else 30
+        a2.hist(ev, bins=bins, color="C3", alpha=0.8)
+        a2.yaxis.get_major_locator().set_params(integer=True)
     e = agg["emergency"]
     rate = e["events_per_vehicle_minute"]
     a2.set_title(
