@@ -323,6 +323,13 @@ class StepCore:
     max_state_age_s : float
         Own state older than this -> BAD_STATE step (NaN state to the scheme, which keeps or
         starts its emergency stop).
+    xi_v_tolerance : float
+        P_i(t) checks the measured velocity against Xi_v at k = 0 (16c)(16d), and its plans
+        ride the Xi_v boundary; a real plant (lag, the solve and transport delay before u_0
+        takes effect, cm/s rounding of UTM_GLOBAL_POSITION) overshoots it by a few mm/s, which
+        would make P_i(t) infeasible every few steps. A measured velocity (own or a nominal
+        peer's) at most this fraction outside Xi_v is scaled back onto its boundary (counted
+        in ``velocity_projections``); farther out it is passed unchanged. 0 disables.
     """
 
     def __init__(
@@ -332,6 +339,7 @@ class StepCore:
         adapter: AutopilotAdapter,
         design: SetsDesign | None = None,
         max_state_age_s: float = 0.5,
+        xi_v_tolerance: float = 0.02,
     ) -> None:
         self.scenario = scenario
         self.index = index
@@ -348,6 +356,10 @@ class StepCore:
         self.z_hold_ned_m = float(self.vehicle.position_m[2])
         self.bad_state_steps = 0
         self.consecutive_bad = 0
+        self.xi_v_tolerance = xi_v_tolerance
+        self.velocity_projections = 0
+        self._H = np.asarray(self.design.xi_v.H, dtype=float).reshape(-1, self.n)
+        self._h = np.asarray(self.design.xi_v.h, dtype=float).reshape(-1)
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
 
     def reset_plan(self) -> None:
@@ -371,14 +383,25 @@ class StepCore:
             return None
         return st.pos_ned_m, st.vel_ned_m_s, self.adapter.state_age_s()
 
+    def project_velocity(self, v: np.ndarray) -> np.ndarray:
+        """``v`` (n,) scaled onto Xi_v when it is outside by at most ``xi_v_tolerance``."""
+        if self.xi_v_tolerance <= 0 or self._h.size == 0 or not np.all(np.isfinite(v)):
+            return v
+        ratio = float(np.max((self._H @ v) / self._h))
+        if 1.0 < ratio <= 1.0 + self.xi_v_tolerance:
+            self.velocity_projections += 1
+            return v / ratio * (1.0 - 1e-9)
+        return v
+
     def peer_infos(self, now_s: float) -> list[PeerInfo]:
         n = self.n
         out = []
         for p in self.peers.snapshot(now_s):
+            vel = p.vel_ned_m_s[:n] if p.emergency else self.project_velocity(p.vel_ned_m_s[:n])
             out.append(
                 PeerInfo(
                     id=p.sysid,
-                    x=np.concatenate([p.pos_ned_m[:n], p.vel_ned_m_s[:n]]),
+                    x=np.concatenate([p.pos_ned_m[:n], vel]),
                     emergency=p.emergency,
                     r_e_pos_m=None if p.r_e_pos_ned_m is None else p.r_e_pos_ned_m[:n],
                     stale=p.stale,
@@ -402,7 +425,7 @@ class StepCore:
             self.bad_state_steps += 1
             self.consecutive_bad += 1
         else:
-            x = np.concatenate([st[0][:n], st[1][:n]])
+            x = np.concatenate([st[0][:n], self.project_velocity(st[1][:n])])
             age = st[2]
             self.consecutive_bad = 0
         res = self.scheme.step(k * self.period_s, x, self.peer_infos(now_s))
@@ -587,6 +610,7 @@ class CompanionRuntime:
         self._last_result: StepResult | None = None
         self._fds = [f for f in (self._fd(ap_link), self._fd(team_link)) if f is not None]
         self._control_confirmed = False
+        self.ready = False
 
     # -- helpers ----------------------------------------------------------------------------
     @staticmethod
@@ -708,6 +732,7 @@ class CompanionRuntime:
             "vehicle": self.id,
             "pid": os.getpid(),
             "phase": self.phase.value,
+            "ready": self.ready,
             "exit_reason": self.stats.exit_reason,
             "t0_s": self.t0,
             "steps": self.stats.steps,
@@ -718,6 +743,7 @@ class CompanionRuntime:
             },
             "first_setpoint_after_heartbeat_s": fs,
             "bad_state_steps": self.core.bad_state_steps,
+            "velocity_projections": self.core.velocity_projections,
             "autopilot": c.__dict__,
             "team_link": self.team_link.counters().__dict__,
             "autopilot_link": self.ap_link.counters().__dict__,
@@ -938,11 +964,11 @@ class CompanionRuntime:
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s
-                if self.t0 is not None and now >= self.t0 - 1e-9:
+                if self.t0 is not None and now >= self.t0 - 1e-6:
                     self._set_phase(Phase.FLYING)
                     next_t = self.t0
                     continue
-                next_t = now + ts
+                next_t = now + ts if self.t0 is None else min(now + ts, self.t0)
                 continue
             # -- flying ---------------------------------------------------------------------
             k = int(round((next_t - self.t0) / ts))
@@ -985,6 +1011,7 @@ class CompanionRuntime:
         return self.core.z_hold_ned_m if self.n == 2 else None
 
     def write_status_ready(self) -> None:
+        self.ready = True
         self._note("ready")
         self.write_status()
         print(f"companion {self.id}: ready", flush=True)

@@ -96,6 +96,14 @@ def main(argv: list[str] | None = None) -> int:
             print("formation companion: --clock-ref must be MONO:UTC", file=sys.stderr)
             return ExitCode.BAD_ARGS
     clock = ScaledClock(args.speedup, ref_mono, ref_utc)
+    if args.speedup != 1.0:
+        # the solver's limit is wall time: keep it the same share of the (shorter) wall period
+        import dataclasses
+
+        rhc = dataclasses.replace(
+            scenario.rhc, time_limit_s=scenario.rhc.time_limit_s / args.speedup
+        )
+        scenario = dataclasses.replace(scenario, rhc=rhc)
     ap_url = args.autopilot or default_autopilot_url(args.flavour, index)
     try:
         if args.check:
