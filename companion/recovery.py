@@ -20,9 +20,9 @@ the other starting from the outside". This module implements exactly that rule, 
   A turn ends when the mover is in its slot, stops progressing, or times out; each member sees
   that from the mover's broadcast positions.
 * **Detours.** The mover aims at its slot; when the straight way there crosses the zone of a
-  holding vehicle or an (enlarged) obstacle, it aims first at a waypoint beside the blocker on
-  the canonical side (the right of its direction of travel, else the left), which turns the local
-  minimum into a descent direction for the 1-norm cost of P_i(t).
+  holding vehicle or an (enlarged) obstacle, it aims at the next corner of the shortest way round
+  them (a visibility graph over the box corners), which turns the local minimum of the short
+  horizon into a descent direction for the 1-norm cost of P_i(t).
 
 Safety never depends on this module: the mover still solves P_i(t) with every constraint, and
 falls back to its emergency stop when that is infeasible. Recovery only changes *targets* (and
@@ -133,6 +133,7 @@ class DeadlockRecovery:
         self._turn_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)
         self._hold_pos: np.ndarray | None = None
         self._cooldown_until = -np.inf
+        self._wp: np.ndarray | None = None
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -170,43 +171,122 @@ class DeadlockRecovery:
             sorted(members, key=lambda m: (-round(float(np.linalg.norm(pos[m] - c)), 6), m))
         )
 
+    def _blockers(self, p2: np.ndarray, holders: list[np.ndarray]) -> list[tuple]:
+        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe) and the
+        enlarged obstacles. A zone the mover is already in shrinks to the hard 2 hw, or is left
+        out if the mover is inside that too (an overlapping start: P_i(t) pushes it out)."""
+
+        def inside(q, lo, hi):
+            return bool(np.all(q > lo) and np.all(q < hi))
+
+        boxes = []
+        for h in holders:
+            for grow in (2 * self.hw + self.d_safe, 2 * self.hw):
+                lo, hi = h[:2] - grow, h[:2] + grow
+                if not inside(p2, lo, hi):
+                    boxes.append((lo, hi))
+                    break
+        for ob in self.obstacles:
+            lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
+            if not inside(p2, lo, hi):
+                boxes.append((lo, hi))
+        return boxes
+
+    def _reachable_goal(self, g2: np.ndarray, boxes: list[tuple]) -> np.ndarray | None:
+        """The goal, or, if a blocker covers it, the nearest point just outside the blockers."""
+
+        def blocked(q):
+            return any(np.all(q > lo) and np.all(q < hi) for lo, hi in boxes)
+
+        if not blocked(g2):
+            return g2
+        c = self.cfg.clearance_m
+        cands = []
+        for lo, hi in boxes:
+            if np.all(g2 > lo) and np.all(g2 < hi):
+                for ax in range(2):
+                    for edge, sgn in ((lo[ax], -1.0), (hi[ax], 1.0)):
+                        q = g2.copy()
+                        q[ax] = edge + sgn * c
+                        if not blocked(q):
+                            cands.append(q)
+        if not cands:
+            return None
+        return min(cands, key=lambda q: (float(np.linalg.norm(q - g2)), tuple(q)))
+
     def waypoint(
         self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
     ) -> np.ndarray | None:
-        """A point beside the first blocker on the straight way p -> goal, or None."""
-        d = goal - p
-        dist = float(np.linalg.norm(d))
-        if dist < 1e-6:
-            return None
-        d = d / dist
+        """Next corner of the shortest path p -> goal around the blockers, or None if the way is
+        straight. Visibility graph over the box corners (outset by the clearance), Dijkstra; the
+        previous waypoint is kept while it stays visible and within 10 % of the best path, so that
+        the mover does not hesitate between two equally short ways round. A goal covered by a
+        holder's zone is replaced by the nearest point outside it (the mover waits there until
+        the holder's own turn)."""
         n = p.shape[0]
-        boxes = []
-        grow = 2 * self.hw + self.d_safe
-        for h in holders:
-            boxes.append((h - grow, h + grow))
-        for ob in self.obstacles:
-            boxes.append((ob[0][:n] - self.obs_margin, ob[1][:n] + self.obs_margin))
-        first, first_s = None, np.inf
-        for lo, hi in boxes:
-            if np.all(p > lo) and np.all(p < hi):
-                continue  # already inside (overlapping start): nothing to aim around
-            if segment_hits_box(p, goal, lo, hi):
-                s = float(np.dot(0.5 * (lo + hi) - p, d))
-                if 0 <= s < first_s:
-                    first, first_s = (lo, hi), s
-        if first is None:
+        p2 = np.asarray(p[:2], float)
+        boxes = self._blockers(p2, holders)
+        g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
+        if g2 is None:
+            self._wp = None
             return None
-        lo, hi = first
-        c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        right = np.zeros(n)
-        right[0], right[1] = -d[1], d[0]
-        for side in (right, -right):
-            reach = float(np.sum(np.abs(side[:2]) * half[:2])) + self.cfg.clearance_m
-            wp = c.copy()
-            wp[:2] = c[:2] + side[:2] * reach
-            if not any(np.all(wp > b[0]) and np.all(wp < b[1]) for b in boxes):
-                return wp
-        return None
+
+        def visible(a: np.ndarray, b: np.ndarray) -> bool:
+            shrink = 1e-6
+            return not any(segment_hits_box(a, b, lo + shrink, hi - shrink) for lo, hi in boxes)
+
+        if visible(p2, g2):
+            self._wp = None
+            if np.allclose(g2, goal[:2]):
+                return None
+            wp = np.array(goal, dtype=float)
+            wp[:2] = g2
+            return wp
+        c = self.cfg.clearance_m
+        nodes = [p2, g2]
+        for lo, hi in boxes:
+            for x in (lo[0] - c, hi[0] + c):
+                for y in (lo[1] - c, hi[1] + c):
+                    q = np.array([x, y])
+                    if not any(np.all(q > bl) and np.all(q < bh) for bl, bh in boxes):
+                        nodes.append(q)
+        m = len(nodes)
+        dist = np.full(m, np.inf)
+        prev = np.full(m, -1)
+        dist[1] = 0.0  # Dijkstra from the goal: dist[k] = length of the best way k -> goal
+        done = np.zeros(m, bool)
+        for _ in range(m):
+            k = int(np.argmin(np.where(done, np.inf, dist)))
+            if not np.isfinite(dist[k]):
+                break
+            done[k] = True
+            for j in range(m):
+                if not done[j] and visible(nodes[k], nodes[j]):
+                    alt = dist[k] + float(np.linalg.norm(nodes[k] - nodes[j]))
+                    if alt < dist[j] - 1e-9:
+                        dist[j], prev[j] = alt, k
+        if not np.isfinite(dist[0]):
+            self._wp = None
+            return None  # boxed in: aim straight, P_i(t) and the turn timeout handle it
+        best = int(prev[0])
+        best_len = dist[0]
+        if self._wp is not None and visible(p2, self._wp):
+            # keep the current corner while its way is nearly as short
+            k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
+            if np.linalg.norm(nodes[k] - self._wp) < 1e-6:
+                keep = float(np.linalg.norm(p2 - self._wp)) + dist[k]
+                if keep <= 1.1 * best_len and np.linalg.norm(p2 - self._wp) > c:
+                    best = k
+        wp2 = nodes[best]
+        if best == 1 and np.allclose(g2, goal[:2]):
+            self._wp = None
+            return None
+        self._wp = wp2.copy()
+        wp = np.array(goal, dtype=float)
+        wp[:2] = wp2
+        if n > 2:
+            wp[2:] = p[2:]
+        return wp
 
     @property
     def order(self) -> tuple[int, ...]:

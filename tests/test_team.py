@@ -152,3 +152,14 @@ def test_team_run_is_deterministic_for_a_seed(seed):
     )
     a, b = run_team(s, seed=seed), run_team(s, seed=seed)
     np.testing.assert_array_equal(a.fine_pos_m, b.fine_pos_m)
+
+
+def test_head_on_dead_locks_without_recovery_and_completes_with_it():
+    starts, targets = [[0.0, 0.0], [14.0, 0.0]], [[14.0, 0.0], [0.0, 0.0]]
+    stuck = run_team(build(starts, targets, duration_s=45.0, rhc={"deadlock_recovery": False}))
+    freed = run_team(build(starts, targets, duration_s=45.0))
+    assert summarize(stuck)["time_to_formation_s"] is None
+    assert np.all(final_slot_errors(stuck) > 5.0)  # still facing each other
+    summ = summarize(freed)
+    assert summ["time_to_formation_s"] is not None and summ["deadlock_recoveries"] >= 1
+    assert min_pair_distance(freed) > freed.scenario.protection.collision_distance_m
