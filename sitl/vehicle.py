@@ -47,6 +47,10 @@ class PhysicsParams:
         ``wind_tau_s``); 0 = calm.
     position_noise_m, velocity_noise_m_s : std of the noise on reported states.
     seed : seed of every random draw.
+    jerk_limit_m_s3 : optional per-axis rate limit on the command before the lag [m/s^3]
+        (ArduPilot limits how fast its acceleration target may change); 0 = none.
+    delay_s : optional dead time of the command [s], rounded to whole steps; 0 = none.
+    With both 0 (the default) the plant is exactly the lagged model (1).
     """
 
     dt_s: float = 0.01
@@ -65,6 +69,8 @@ class PhysicsParams:
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
     seed: int = 0
+    jerk_limit_m_s3: float = 0.0  # rate limit on the command (ArduPilot PSC_JERK_XY 5); 0 = none
+    delay_s: float = 0.0  # dead time between the command and the lag (ArduPilot ~0.08 s)
 
 
 def lag_matrices(dt_s: float, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +130,9 @@ class Fleet:
         self._A, self._B = A, B
         self._kp = np.array([params.kp_pos, params.kp_pos, params.kp_pos_z])
         self._kv = np.array([params.kv_vel, params.kv_vel, params.kv_vel_z])
+        self._u_prev = np.zeros((n, 3))
+        n_delay = int(round(params.delay_s / params.dt_s))
+        self._delay_line = [np.zeros((n, 3)) for _ in range(n_delay)]
 
     # ------------------------------------------------------------------ setpoints (one vehicle)
     def set_target(
@@ -195,6 +204,13 @@ class Fleet:
         if off.any():
             u[off] = 0.0
             u[off, 2] = np.where(self.landed[off], 0.0, GRAVITY_M_S2)
+        if P.jerk_limit_m_s3 > 0:
+            du = P.jerk_limit_m_s3 * dt
+            u = self._u_prev + np.clip(u - self._u_prev, -du, du)
+            self._u_prev = u.copy()
+        if self._delay_line:
+            self._delay_line.append(u)
+            u = self._delay_line.pop(0)
         A, B = self._A, self._B
         p, v, a = self.p, self.v, self.a
         p_new = A[0, 0] * p + A[0, 1] * v + A[0, 2] * a + B[0] * u

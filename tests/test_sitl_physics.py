@@ -1,6 +1,7 @@
 """SITL vehicle physics (sitl/vehicle.py) against model (1) with the inner-loop lag."""
 
 import numpy as np
+import pytest
 
 from companion.model import double_integrator_with_lag
 from sitl.vehicle import Fleet, PhysicsParams
@@ -88,3 +89,29 @@ def test_wind_and_noise_are_seeded():
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     assert np.linalg.norm(runs[0][0][:2]) > 1e-4  # the wind did push it
+
+
+def test_optional_jerk_limit_leaves_a_squared_over_j_of_velocity_after_a_pulse():
+    # MAVLINK_NOTES 2: a +A/-A pulse through a jerk limit J leaves A^2/J of velocity behind
+    A, J = 1.0, 5.0
+    fleet = _airborne_fleet(dt_s=0.01, tau_s=0.0, jerk_limit_m_s3=J, delay_s=0.08)
+    for a, n in ((A, 200), (-A, 200), (0.0, 100)):
+        fleet.set_target(0, acc=np.array([a, 0.0, 0.0]))
+        for _ in range(n):
+            fleet.step()
+    # the +A -> -A swing lasts 2A/J s with zero area instead of -2A^2/J: +2A^2/J; the start
+    # and end ramps (A/J s each) lose A^2/2J each: net +A^2/J
+    assert fleet.v[0, 0] == pytest.approx(A**2 / J, abs=0.01)
+
+
+def test_delay_shifts_the_response_by_whole_steps():
+    ref = _airborne_fleet(dt_s=0.01, tau_s=0.1)
+    late = _airborne_fleet(dt_s=0.01, tau_s=0.1, delay_s=0.08)
+    ref.set_target(0, acc=np.array([1.0, 0.0, 0.0]))
+    late.set_target(0, acc=np.array([1.0, 0.0, 0.0]))
+    hist = []
+    for _ in range(100):
+        ref.step()
+        late.step()
+        hist.append((ref.v[0, 0], late.v[0, 0]))
+    np.testing.assert_allclose([h[1] for h in hist[8:]], [h[0] for h in hist[:-8]], atol=1e-12)

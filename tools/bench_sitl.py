@@ -2,7 +2,9 @@
 
 ``bench_sitl(n_vehicles=50, seconds=10.0)`` runs the world as fast as it can (no clients; each
 vehicle's stream goes to a sink socket on 127.0.0.1 that nobody reads) and returns the realtime
-factor reached, for ``n_vehicles`` and for 6 vehicles (the paper's team).
+factor reached, for ``n_vehicles`` and for 6 vehicles (the paper's team); then it runs the
+``n_vehicles`` world paced at real time for ``realtime_s`` and reports overruns (times it fell
+more than 0.5 s behind) and the CPU fraction of one core it used.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from sitl.world import World
 __all__ = ["bench_sitl"]
 
 
-def _run(n: int, seconds: float, flavour: str) -> dict:
+def _run(n: int, seconds: float, flavour: str, speedup: float = math.inf) -> dict:
     sc = load_scenario(DEFAULT_CONFIG)
     vehicles = tuple(
         VehicleConfig(k + 1, np.array([0.0, 8.0 * k, -10.0]), np.array([1.0, 0.0, 0.0]))
@@ -45,7 +47,7 @@ def _run(n: int, seconds: float, flavour: str) -> dict:
         world.step(0.1)  # warm-up
         tx0 = sum(ap.counters.tx for ap in world.autopilots)
         wall0, cpu0 = time.perf_counter(), time.process_time()
-        world.run(speedup=math.inf, duration_s=seconds)
+        world.run(speedup=speedup, duration_s=seconds)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         tx = sum(ap.counters.tx for ap in world.autopilots) - tx0
     finally:
@@ -60,10 +62,14 @@ def _run(n: int, seconds: float, flavour: str) -> dict:
         "realtime_factor": seconds / wall,
         "messages_per_sim_second": tx / seconds,
         "physics_hz": 1.0 / world.dt_s,
+        "speedup_requested": speedup,
+        "overruns": world.overruns,
     }
 
 
-def bench_sitl(n_vehicles: int = 50, seconds: float = 10.0, flavour: str = "px4") -> dict:
+def bench_sitl(
+    n_vehicles: int = 50, seconds: float = 10.0, flavour: str = "px4", realtime_s: float = 3.0
+) -> dict:
     """Realtime factor of the SITL world running as fast as possible.
 
     Returns
@@ -74,12 +80,19 @@ def bench_sitl(n_vehicles: int = 50, seconds: float = 10.0, flavour: str = "px4"
     """
     big = _run(n_vehicles, seconds, flavour)
     six = _run(6, seconds, flavour)
-    return {
+    runs = [big, six]
+    out = {
         "n_vehicles": n_vehicles,
         "realtime_factor": big["realtime_factor"],
         "speedup_6": six["realtime_factor"],
-        "runs": [big, six],
     }
+    if realtime_s > 0:  # the same world paced by the wall clock: does it keep up?
+        rt = _run(n_vehicles, realtime_s, flavour, speedup=1.0)
+        runs.append(rt)
+        out["realtime_overruns"] = rt["overruns"]
+        out["realtime_cpu_fraction"] = rt["cpu_seconds"] / rt["wall_seconds"]
+    out["runs"] = runs
+    return out
 
 
 if __name__ == "__main__":

@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tau", type=float, default=None, help="inner-loop lag [s] (default: config or 0.1)"
     )
+    p.add_argument("--jerk", type=float, default=0.0, help="command jerk limit [m/s^3] (0 = none)")
+    p.add_argument("--delay", type=float, default=0.0, help="command dead time [s] (0 = none)")
     p.add_argument("--airborne", action="store_true", help="start in the air at the config state")
     p.add_argument(
         "--duration", type=float, default=None, help="stop after this much simulated time [s]"
@@ -62,8 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         level=getattr(logging, args.log_level.upper(), logging.WARNING),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    import dataclasses
+
     from companion.config import DEFAULT_CONFIG, ConfigError, load_scenario
-    from sitl.world import World
+    from sitl.world import World, physics_for
 
     try:
         scenario = load_scenario(args.config or DEFAULT_CONFIG)
@@ -81,7 +85,11 @@ def main(argv: list[str] | None = None) -> int:
             link=args.link,
             base_port=args.base_port,
             n_vehicles=args.vehicles,
-            tau_s=args.tau,
+            physics=dataclasses.replace(
+                physics_for(scenario, args.flavour, args.tau),
+                jerk_limit_m_s3=args.jerk,
+                delay_s=args.delay,
+            ),
             airborne=args.airborne,
         )
     except OSError as e:
@@ -107,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     finally:
         world.close()
-    print("sitl: stopped", flush=True)
+    try:
+        print("sitl: stopped", flush=True)
+    except BrokenPipeError:  # stdout closed by the reader (e.g. `| head`): still a clean stop
+        pass
     return 0
 
 
