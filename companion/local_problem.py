@@ -182,6 +182,7 @@ class LocalProblemParams:
     lp_dive: bool = True  # LP bound + rounding before branch and bound
     lp_presolve: bool = True  # presolve for the LPs of the dive / branch and bound (measured)
     root_lp_presolve: bool = True  # presolve for the root LP relaxation
+    branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
 
     def __post_init__(self) -> None:
@@ -599,6 +600,8 @@ class _Data:
     em_states: dict  # neighbour index -> (states, inputs)
     free_cols: np.ndarray  # (f,) int32 free binaries
     free_groups: np.ndarray  # (f,) disjunction id of each free binary
+    free_steps: np.ndarray  # (f,) step index (k - 1) of each free binary
+    integrality: np.ndarray | None = None  # (ncol,) for the MIP: free binaries only
 
 
 def _speed_boxes(params: LocalProblemParams, relax: bool) -> np.ndarray:
@@ -710,6 +713,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     cols_c: list[np.ndarray] = []
     vals_c: list[np.ndarray] = []
     grp_c: list[np.ndarray] = []
+    stp_c: list[np.ndarray] = []
     n_free = 0
     n_groups = 0
     ids = d["ids"]
@@ -765,6 +769,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         vals_c.append(-M[free])
         grp = n_groups + np.arange(L.shape[0] * L.shape[1]).reshape(L.shape[0], L.shape[1])
         grp_c.append(np.broadcast_to(grp[..., None], L.shape)[free])
+        stp_c.append(np.broadcast_to(np.arange(L.shape[1])[None, :, None], L.shape)[free])
         n_groups += L.shape[0] * L.shape[1]
         n_free += int(free.sum())
 
@@ -842,6 +847,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)
     groups = np.concatenate(grp_c) if grp_c else np.zeros(0, dtype=int)
+    steps = np.concatenate(stp_c) if stp_c else np.zeros(0, dtype=int)
     return _Data(
         col_lb,
         col_ub,
@@ -855,6 +861,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         em_states,
         coeff_cols.astype(np.int32),
         groups,
+        steps,
     )
 
 
@@ -900,6 +907,8 @@ class LocalProblem:
         LocalProblem.n_builds_total += 1
         self._last_cost = self.st.cost.copy()
         self._last_integ = self.st.integrality.copy()
+        self._all_continuous = np.zeros_like(self._last_integ)
+        self._mip_integrality = self._last_integ
         self.lp_dive = bool(params.lp_dive)
 
     def _set_options(self) -> None:
@@ -983,10 +992,7 @@ class LocalProblem:
             # fixed binaries (lb == ub) are declared continuous: same feasible set, less MIP work
             integ = st.integrality.copy()
             integ[data.col_lb == data.col_ub] = 0
-            ch = np.flatnonzero(integ != self._last_integ).astype(np.int32)
-            if len(ch):
-                h.changeColsIntegrality(len(ch), ch, integ[ch])
-                self._last_integ = integ
+            data.integrality = integ
             return self._solve_loaded(d, data, warm_start)
         except Exception as exc:  # noqa: BLE001 - solver trouble is a result, not a crash
             log.warning("HiGHS failed: %s", exc)
@@ -994,18 +1000,33 @@ class LocalProblem:
         finally:
             self.n_solves += 1
 
+    def _set_integrality(self, integ: np.ndarray) -> None:
+        ch = np.flatnonzero(integ != self._last_integ).astype(np.int32)
+        if len(ch):
+            self.h.changeColsIntegrality(len(ch), ch, integ[ch])
+            self._last_integ = integ
+
     def _run(self, budget_s: float, relaxation: bool, root: bool = False) -> float:
-        """One HiGHS run within ``budget_s``; returns its run time [s]."""
+        """One HiGHS run within ``budget_s``; returns its run time [s].
+
+        LPs (``relaxation``) are solved as true LPs (every column continuous), so that the
+        simplex hot-starts from the basis of the previous LP; the MIP gets its integrality back.
+        """
         h = self.h
-        h.setOptionValue("solve_relaxation", relaxation)
+        if relaxation:
+            self._set_integrality(self._all_continuous)
+        else:
+            self._set_integrality(self._mip_integrality)
         # re-solved LPs: no presolve, so that the simplex hot-starts from the previous basis
         lp_pre = self.params.lp_presolve or (root and self.params.root_lp_presolve)
         want = "off" if (relaxation and not lp_pre) else self._presolve
         if want != self._presolve_now:
             h.setOptionValue("presolve", want)
             self._presolve_now = want
-        h.setOptionValue("time_limit", budget_s if math.isfinite(budget_s) else _INF)
         t0 = h.getRunTime()
+        # HiGHS compares time_limit with the run time accumulated over ALL runs of this Highs
+        # object (checked: 5 runs of 0.1 ms each hit a 0.5 ms limit), so the limit is t0 + budget
+        h.setOptionValue("time_limit", t0 + budget_s if math.isfinite(budget_s) else _INF)
         h.run()
         return h.getRunTime() - t0
 
@@ -1022,6 +1043,7 @@ class LocalProblem:
         The answer depends only on the instance, never on the warm start.
         """
         h, p = self.h, self.params
+        self._mip_integrality = data.integrality
         tl = float(p.time_limit_s)
         budget = tl if (math.isfinite(tl) and tl > 0) else math.inf
         used = 0.0
@@ -1149,11 +1171,21 @@ class LocalProblem:
             if not frac.any():
                 inc_x, inc_obj = x_node, z
                 continue
-            # most undecided group among those with a fractional member
             best_g, best_val = None, math.inf
+            rule = p.branching
             for mem in members:
                 if frac[mem].any():
+                    if rule == "first":  # first fractional disjunction (pair-major, k up)
+                        best_g = mem
+                        break
+                    if rule == "earliest":  # earliest step over all disjunctions
+                        kk = float(data.free_steps[mem[0]])
+                        if kk < best_val:
+                            best_g, best_val = mem, kk
+                        continue
+                    # "undecided": smallest largest side value; "decided": the largest
                     mx = float(bv[mem].max())
+                    mx = -mx if rule == "decided" else mx
                     if mx < best_val:
                         best_g, best_val = mem, mx
             sides = best_g[np.argsort(-bv[best_g], kind="stable")]

@@ -324,17 +324,24 @@ def random_instances(n: int, seed: int) -> list[tuple[LocalInput, bool]]:
 
 
 def test_cross_check_against_cvxpy_reference():
-    cache = LocalProblemCache(PARAMS)
-    cache_no_row = LocalProblemCache(dataclasses.replace(PARAMS, right_of_way=False))
-    n_feas = n_inf = 0
-    for inp, row in random_instances(60, seed=11):
-        params = PARAMS if row else cache_no_row.params
-        res = (cache if row else cache_no_row).solve(inp)
-        status, obj, u0 = solve_reference(params, inp)
-        assert res.status is status, (res.status, status)
+    """60 seeded instances, each solver path: same verdict, same optimum within 1e-6 relative."""
+    variants = [
+        PARAMS,
+        dataclasses.replace(PARAMS, right_of_way=False),
+        dataclasses.replace(PARAMS, lp_dive=False),  # HiGHS branch and bound only
+        dataclasses.replace(PARAMS, max_bnb_lps=1),  # dive, then HiGHS MIP from the incumbent
+    ]
+    caches = [LocalProblemCache(p) for p in variants]
+    n_feas = n_inf = n_em = 0
+    for i, (inp, _) in enumerate(random_instances(60, seed=11)):
+        cache = caches[i % len(caches)]
+        res = cache.solve(inp)
+        status, obj, u0 = solve_reference(cache.params, inp)
+        assert res.status is status, (i, res.status, status)
+        n_em += bool(np.any(inp.neighbour_emergency))
         if status is SolveStatus.OPTIMAL:
             n_feas += 1
-            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6)
+            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6), i
         else:
             n_inf += 1
-    assert n_feas >= 15 and n_inf >= 5, (n_feas, n_inf)
+    assert n_feas >= 15 and n_inf >= 5 and n_em >= 10, (n_feas, n_inf, n_em)

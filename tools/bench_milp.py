@@ -9,8 +9,9 @@
 
 on planar N = 10, 2 neighbours, 2 obstacles, with states from the paper scenario
 (configs/paper_six_uav.toml): the six vehicles fly from line abreast toward the moving triangle
-under a simple saturated PD law, snapshots are taken along the way and perturbed; vehicle i is
-drawn at random and its neighbours are its two nearest. Prints nothing.
+in a closed-loop run of this very P_i(t) with the emergency switch (:func:`paper_team_run`),
+snapshots are taken along the way and perturbed; vehicle i is drawn at random and its
+neighbours are its two nearest. Prints nothing.
 
 Until companion/sets.py lands, Xi_v is the box ``|v_axis| <= 1.3 m/s`` and the protection zone
 half-width 2.1 m (see :func:`paper_params`).
@@ -85,61 +86,117 @@ def paper_params(scenario: Scenario | None = None, **overrides) -> LocalProblemP
     return LocalProblemParams(**kw)
 
 
-def paper_instances(
-    n_instances: int, seed: int = 0, scenario: Scenario | None = None, n_neighbours: int = 2
-) -> list[LocalInput]:
-    """Instances from the paper scenario along the way from line abreast to the triangle."""
+def paper_team_run(
+    duration_s: float = 30.0, scenario: Scenario | None = None, params=None
+) -> list[dict]:
+    """Closed-loop run of the paper scenario with this P_i(t) (a minimal stand-in for team.py).
+
+    Six vehicles, each solving P_i(t) with its two nearest neighbours and both obstacles;
+    infeasible (or timed-out) -> logic state 1 and the emergency controller from r_e = (p, 0)
+    (18); back to nominal when feasible. Returns one dict per step with positions, velocities,
+    logic states and r_e of every vehicle.
+    """
+    from companion.local_problem import LocalProblemCache
+
     sc = scenario or load_scenario(DEFAULT_CONFIG)
-    rng = np.random.default_rng(seed)
+    params = params or paper_params(sc, time_limit_s=float("inf"))
+    cache = LocalProblemCache(params)
     n = sc.model.dimensions
     Ts = sc.model.period_s
-    N = sc.rhc.horizon
-    a_nom = sc.limits.a_nominal_m_s2
-    vmax = XI_V_BOX_M_S * 0.95
-    P = np.array([v.position_m[:n] for v in sc.vehicles])
-    V = np.array([v.velocity_m_s[:n] for v in sc.vehicles])
+    N = params.horizon
+    A, B, K = params.model.A, params.model.B, params.K_emergency
+    X = np.array([np.concatenate([v.position_m[:n], v.velocity_m_s[:n]]) for v in sc.vehicles])
     ids = [v.id for v in sc.vehicles]
     slots = np.array(sc.formation.slots_m)[:, :n]
     r0 = np.array(sc.formation.reference_start_m)[:n]
     rv = np.array(sc.formation.reference_velocity_m_s)[:n]
     obstacles = np.array([[o.min_m[:n], o.max_m[:n]] for o in sc.obstacles])
-    # trajectories: saturated PD toward the moving slots, 40 s at Ts
-    steps = int(40.0 / Ts)
-    traj = []
-    p, v = P.copy(), V.copy()
-    for k in range(steps):
-        target = r0 + rv * k * Ts + slots
-        a = np.clip(0.15 * (target - p) + 0.8 * (rv - v), -a_nom, a_nom)
-        v_new = np.clip(v + Ts * a, -vmax, vmax)
-        p = p + Ts * 0.5 * (v + v_new)
-        v = v_new
-        traj.append((k * Ts, p.copy(), v.copy()))
+    nv = len(ids)
+    mode = np.zeros(nv, dtype=bool)
+    r_e = np.zeros((nv, 2 * n))
+    out = []
+    for step in range(int(round(duration_s / Ts))):
+        t = step * Ts
+        out.append({"t": t, "X": X.copy(), "mode": mode.copy(), "r_e": r_e.copy()})
+        U = np.zeros((nv, n))
+        new_mode = mode.copy()
+        for i in range(nv):
+            nb = _nearest(X[:, :n], i, 2)
+            inp = _make_input(X, i, nb, mode, r_e, ids, slots, r0, rv, t, Ts, N, obstacles)
+            res = cache.solve(inp)
+            if res.feasible:
+                new_mode[i] = False
+                U[i] = res.u0
+            else:
+                if not mode[i]:
+                    r_e[i] = np.concatenate([X[i, :n], np.zeros(n)])
+                new_mode[i] = True
+                U[i] = -K @ (X[i] - r_e[i])
+        mode = new_mode
+        X = X @ A.T + U @ B.T
+    return out
+
+
+def _nearest(P: np.ndarray, i: int, k: int) -> np.ndarray:
+    dist = np.linalg.norm(P - P[i], axis=1)
+    dist[i] = np.inf
+    return np.argsort(dist, kind="stable")[:k]
+
+
+def _make_input(X, i, nb, mode, r_e, ids, slots, r0, rv, t, Ts, N, obstacles) -> LocalInput:
+    return LocalInput(
+        x_self=X[i].copy(),
+        x_neighbours=X[nb].copy(),
+        neighbour_emergency=mode[nb].copy(),
+        neighbour_r_e=r_e[nb].copy(),
+        self_id=ids[i],
+        neighbour_ids=tuple(ids[j] for j in nb),
+        slot_self_m=slots[i],
+        slot_neighbours_m=slots[nb],
+        reference_m=r0 + rv * (t + Ts * np.arange(N + 1))[:, None],
+        reference_velocity_m_s=rv,
+        obstacles=obstacles,
+    )
+
+
+_RUN_CACHE: dict = {}
+
+
+def paper_instances(
+    n_instances: int, seed: int = 0, scenario: Scenario | None = None, duration_s: float = 30.0
+) -> list[LocalInput]:
+    """Instances along the paper scenario's way from line abreast to the triangle.
+
+    Snapshots of :func:`paper_team_run` at random steps, for a random vehicle i with its two
+    nearest neighbours (their logic states and r_e as in the run), positions perturbed by
+    N(0, 0.05 m) and velocities by N(0, 0.02 m/s) (kept inside the Xi_v box).
+    """
+    sc = scenario or load_scenario(DEFAULT_CONFIG)
+    key = (sc.source, duration_s)
+    if key not in _RUN_CACHE:
+        _RUN_CACHE[key] = paper_team_run(duration_s, sc)
+    run = _RUN_CACHE[key]
+    rng = np.random.default_rng(seed)
+    n = sc.model.dimensions
+    Ts = sc.model.period_s
+    N = sc.rhc.horizon
+    ids = [v.id for v in sc.vehicles]
+    slots = np.array(sc.formation.slots_m)[:, :n]
+    r0 = np.array(sc.formation.reference_start_m)[:n]
+    rv = np.array(sc.formation.reference_velocity_m_s)[:n]
+    obstacles = np.array([[o.min_m[:n], o.max_m[:n]] for o in sc.obstacles])
+    vmax = XI_V_BOX_M_S
     out = []
     for _ in range(n_instances):
-        t, p, v = traj[int(rng.integers(0, len(traj)))]
-        p = p + rng.normal(0, 0.3, p.shape)
-        v = np.clip(v + rng.normal(0, 0.1, v.shape), -vmax, vmax)
+        snap = run[int(rng.integers(0, len(run)))]
+        X = snap["X"].copy()
+        X[:, :n] += rng.normal(0, 0.05, (len(ids), n))
+        X[:, n:] = np.clip(X[:, n:] + rng.normal(0, 0.02, (len(ids), n)), -vmax, vmax)
         i = int(rng.integers(0, len(ids)))
-        dist = np.max(np.abs(p - p[i]), axis=1)
-        dist[i] = np.inf
-        nb = np.argsort(dist)[:n_neighbours]
-        em = rng.random(n_neighbours) < 0.15
-        x_nb = np.hstack([p[nb], v[nb]])
-        r_e = np.hstack([p[nb], np.zeros((n_neighbours, n))])
-        ref = r0 + rv * (t + Ts * np.arange(N + 1))[:, None]
+        nb = _nearest(X[:, :n], i, 2)
         out.append(
-            LocalInput(
-                x_self=np.concatenate([p[i], v[i]]),
-                x_neighbours=x_nb,
-                neighbour_emergency=em,
-                neighbour_r_e=r_e,
-                self_id=ids[i],
-                neighbour_ids=tuple(ids[j] for j in nb),
-                slot_self_m=slots[i],
-                slot_neighbours_m=slots[nb],
-                reference_m=ref,
-                reference_velocity_m_s=rv,
-                obstacles=obstacles,
+            _make_input(
+                X, i, nb, snap["mode"], snap["r_e"], ids, slots, r0, rv, snap["t"], Ts, N, obstacles
             )
         )
     return out
