@@ -240,7 +240,9 @@ def test_report_of_a_real_simulated_run(tmp_path):
     s = small_base(3, duration_s=3.0)
     f = tmp_path / "small.toml"
     f.write_text(scenario_toml(s))
-    summary, run = simulate_to_dir(load_scenario(f), tmp_path / "sim", progress=False, plots=False)
+    summary, run, _ = simulate_to_dir(
+        load_scenario(f), tmp_path / "sim", progress=False, plots=False
+    )
     files = make_report(tmp_path / "sim", tmp_path / "rep", animation=True, max_frames=8)
     assert (tmp_path / "rep" / "flight.gif").exists() and len(files) == 6
     data = load_run(tmp_path / "sim")

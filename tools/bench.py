@@ -68,6 +68,16 @@ def _sections(quick: bool):
 
         return bench_companion(quick=quick)
 
+    def bridge():
+        from tools.bench_bridge import bench_bridge
+
+        return bench_bridge(quick=quick)
+
+    def report():
+        from tools.bench_report import bench_report
+
+        return bench_report(quick=quick)
+
     return [
         ("sets", sets),
         ("milp", milp),
@@ -75,6 +85,8 @@ def _sections(quick: bool):
         ("scale", scale),
         ("sitl", sitl),
         ("companion", companion),
+        ("bridge", bridge),
+        ("report", report),
     ]
 
 

@@ -34,15 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print("== flight (formation sim) ==")
     out = Path(args.out)
-    summary, _ = sim_cmd.simulate_to_dir(scenario, out, duration_s=args.duration)
+    summary, _, files = sim_cmd.simulate_to_dir(
+        scenario, out, duration_s=args.duration, animation=not args.no_animation
+    )
     sim_cmd.print_summary(summary, out)
-    try:
-        from tools.report import make_report
-    except ImportError:
-        make_report = None
-    if make_report is not None:
-        files = make_report(out, out, animation=not args.no_animation)
-        print("report:")
-        for f in files:
-            print(f"  {f}")
+    print("plots, animation and report:")
+    for f in files:
+        print(f"  {f}")
     return sim_cmd.EXIT_COLLISION if summary["collisions"] else 0

@@ -3,7 +3,8 @@
 DIR/summary.json (keys of DESIGN §1), DIR/scenario.toml (the config as flown), DIR/design.json
 (protection half-width, emergency box), DIR/vehicle_<id>.csv per vehicle (one row per control step:
 time, position, velocity, commanded acceleration, mode, reason, neighbours, solve time) and
-DIR/trajectories.png. Exit status: 0 on a clean run, 3 if any pair collided, 2 on a bad config.
+the report of tools/report.py (trajectories, separation, mode timeline, solve times, animation,
+report.md). Exit status: 0 on a clean run, 3 if any pair collided, 2 on a bad config.
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ def write_run(run, summary: dict, out: Path) -> None:
     src = Path(run.scenario.source)
     if src.is_file():
         (out / "scenario.toml").write_text(src.read_text())
+    else:  # built in code (tests, campaigns): write it out as a config document
+        from companion.randomize import scenario_toml
+
+        (out / "scenario.toml").write_text(scenario_toml(run.scenario))
     design = {
         "protection_half_width_m": run.design.zone.half_width_m,
         "emergency_box_m": run.scenario.limits.emergency_box_m,
@@ -59,8 +64,12 @@ def write_run(run, summary: dict, out: Path) -> None:
                 )
 
 
-def simulate_to_dir(scenario, out: Path, *, seed=None, duration_s=None, progress=True, plots=True):
-    """Run, summarize and write; returns the summary dict (with the realtime factor)."""
+def simulate_to_dir(
+    scenario, out: Path, *, seed=None, duration_s=None, progress=True, plots=True, animation=True
+):
+    """Run, summarize, write the run directory and (with ``plots``) the report into it.
+
+    Returns ``(summary, run, report_files)``; the summary carries the realtime factor."""
     from companion.team import run_team, summarize
 
     bar = None
@@ -86,11 +95,12 @@ def simulate_to_dir(scenario, out: Path, *, seed=None, duration_s=None, progress
     summary["wall_time_s"] = wall
     summary["realtime_factor"] = summary["duration_s"] / wall if wall > 0 else None
     write_run(run, summary, out)
+    files = []
     if plots:
-        from tools.plots import plot_trajectories
+        from tools.report import make_report
 
-        plot_trajectories(run, out / "trajectories.png")
-    return summary, run
+        files = make_report(out, out, animation=animation)
+    return summary, run, files
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -116,7 +126,7 @@ def print_summary(summary: dict, out: Path) -> None:
         )
     if summary.get("realtime_factor"):
         print(f"speed          {summary['realtime_factor']:.1f}x real time")
-    print(f"wrote          {out}/summary.json, vehicle_<id>.csv, trajectories.png")
+    print(f"wrote          {out}/summary.json, vehicle_<id>.csv")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="out/sim", help="run directory (default: out/sim)")
     ap.add_argument("--seed", type=int, default=None, help="random seed (default: the config's)")
     ap.add_argument("--duration", type=float, default=None, help="seconds to fly")
-    ap.add_argument("--no-plots", action="store_true", help="skip the plots")
+    ap.add_argument("--no-plots", action="store_true", help="skip the report (plots, animation)")
+    ap.add_argument("--no-animation", action="store_true", help="report without the animation")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -140,15 +151,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"formation sim: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    summary, _ = simulate_to_dir(
+    summary, _, files = simulate_to_dir(
         scenario,
         out,
         seed=args.seed,
         duration_s=args.duration,
         progress=not args.quiet,
         plots=not args.no_plots,
+        animation=not args.no_animation,
     )
     print_summary(summary, out)
+    for f in files:
+        print(f"report         {f}")
     if summary["collisions"]:
         print(f"formation sim: COLLISION between {summary['collision_pairs']}", file=sys.stderr)
         return EXIT_COLLISION
