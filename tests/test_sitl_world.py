@@ -208,6 +208,9 @@ def test_message_interval_request_message_and_capabilities(px4):
     ):
         assert caps & bit
     assert c.command(mav.MAV_CMD_REQUEST_MESSAGE, 9999) == mav.MAV_RESULT_DENIED
+    c.conn.mav.command_long_send(1, 1, mav.MAV_CMD_GET_HOME_POSITION, 0, 0, 0, 0, 0, 0, 0, 0)
+    home = [m for m in c.step(0.05) if m.get_type() == "HOME_POSITION"]
+    assert home and home[0].latitude == round(w.origins[0].lat_deg * 1e7)
 
 
 def test_local_origin_is_the_takeoff_point_and_geodetic_positions_are_in_the_team_frame():
