@@ -899,6 +899,7 @@ class LocalProblem:
         self.n_neighbours = int(n_neighbours)
         self.n_obstacles = int(n_obstacles)
         self.st = _Structure(params, self.n_neighbours, self.n_obstacles)
+        _speed_boxes(params, False)  # Xi_v extents by LP once, here rather than in solve
         self.h = highspy.Highs()
         self._set_options()
         self._pass_model()

@@ -17,6 +17,7 @@ from companion.local_problem import (
     right_of_way_side,
 )
 from companion.local_problem_cvxpy import solve_reference
+from companion.model import double_integrator
 from tools.bench_milp import paper_instances, paper_params
 
 N_AX = 2
@@ -162,7 +163,7 @@ def test_infeasible_overlap_and_speed():
 
 
 def test_tiny_time_limit_never_crashes():
-    insts = paper_instances(12, seed=3)
+    insts = paper_instances(12, seed=3, duration_s=8.0)
     seen = set()
     for tl in (1e-7, 1e-4, 2e-3):
         prob = LocalProblem(dataclasses.replace(PARAMS, time_limit_s=tl), 2, 2)
@@ -190,7 +191,7 @@ def test_warm_start_same_objective(lp_dive):
     cold_prob = LocalProblem(params, 2, 2)
     n_cmp = 0
     any_warm = False
-    for inp in paper_instances(8, seed=5):
+    for inp in paper_instances(8, seed=5, duration_s=8.0):
         prev = prob.solve(inp)
         for _ in range(3):
             if not prev.feasible:
@@ -272,7 +273,7 @@ def test_model_built_once_and_reused():
     p1 = cache.get(2, 2)
     assert cache.get(2, 2) is p1
     builds = LocalProblem.n_builds_total
-    insts = paper_instances(10, seed=7)
+    insts = paper_instances(10, seed=7, duration_s=8.0)
     for i, inp in enumerate(insts):
         em = np.array([i % 2 == 0, i % 3 == 0])
         inp = dataclasses.replace(inp, neighbour_emergency=em, relax_xi_v=(i % 4 == 0))
@@ -345,3 +346,46 @@ def test_cross_check_against_cvxpy_reference():
         else:
             n_inf += 1
     assert n_feas >= 15 and n_inf >= 5 and n_em >= 10, (n_feas, n_inf, n_em)
+
+
+def test_three_dimensional_cross_check():
+    """n_axes = 3: 6 binaries per pair per step; same optimum as the reference."""
+    model = double_integrator(TS, 3)
+    k_p, k_v = PARAMS.K_emergency[0, 0], PARAMS.K_emergency[0, 2]  # per-axis LQR gain
+    params = dataclasses.replace(
+        PARAMS,
+        model=model,
+        xi_v_H=np.vstack([np.eye(3), -np.eye(3)]),
+        xi_v_h=np.full(6, 1.3),
+        K_emergency=np.hstack([np.eye(3) * k_p, np.eye(3) * k_v]),
+    )
+    rng = np.random.default_rng(4)
+    cache = LocalProblemCache(params)
+    statuses = set()
+    for _ in range(6):
+        x = np.hstack([rng.uniform(-5, 5, (3, 3)), rng.uniform(-1.2, 1.2, (3, 3))])
+        inp = LocalInput(
+            x_self=x[0],
+            x_neighbours=x[1:],
+            neighbour_emergency=np.array([False, rng.random() < 0.5]),
+            neighbour_r_e=np.hstack([x[1:, :3], np.zeros((2, 3))]),
+            self_id=1,
+            neighbour_ids=(2, 3),
+            slot_self_m=rng.uniform(-4, 4, 3),
+            slot_neighbours_m=rng.uniform(-4, 4, (2, 3)),
+            reference_m=np.zeros((params.horizon + 1, 3)),
+            reference_velocity_m_s=np.zeros(3),
+            obstacles=np.array([[[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]]),
+        )
+        res = cache.solve(inp)
+        status, obj, _ = solve_reference(params, inp)
+        statuses.add(status)
+        assert res.status is status
+        if res.feasible:
+            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6)
+            assert res.binaries_pairs.shape[-1] == 6
+            for k in range(1, params.horizon + 1):
+                for j in range(2):
+                    d = np.max(np.abs(res.states_self[k, :3] - res.states_neighbours[j, k, :3]))
+                    assert d >= 2 * HW - 1e-6
+    assert SolveStatus.OPTIMAL in statuses
