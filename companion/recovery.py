@@ -64,6 +64,7 @@ class RecoveryDirective:
     order: tuple[int, ...] = ()
     waypoint_m: np.ndarray | None = None
     hold_pos_m: np.ndarray | None = None
+    holders: tuple[int, ...] = ()  # for MOVE: the members holding still while this one moves
 
 
 _NORMAL = RecoveryDirective(Directive.NORMAL)
@@ -214,46 +215,36 @@ class DeadlockRecovery:
             return None
         return min(cands, key=lambda q: (float(np.linalg.norm(q - g2)), tuple(q)))
 
-    def waypoint(
-        self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
-    ) -> np.ndarray | None:
-        """Next corner of the shortest path p -> goal around the blockers, or None if the way is
-        straight. Visibility graph over the box corners (outset by the clearance), Dijkstra; the
-        previous waypoint is kept while it stays visible and within 10 % of the best path, so that
-        the mover does not hesitate between two equally short ways round. A goal covered by a
-        holder's zone is replaced by the nearest point outside it (the mover waits there until
-        the holder's own turn)."""
-        n = p.shape[0]
+    def _ways(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]):
+        """Shortest ways to the (reachable) goal around the blockers, by Dijkstra from the goal
+        over a visibility graph of the box corners (outset by the clearance).
+
+        Returns ``(nodes, dist, prev, g2, visible)``: node 0 is p, node 1 the reachable goal g2;
+        ``dist[k]`` is the length of the best way from node k to g2, ``prev[k]`` its next node.
+        None if the goal cannot be reached at all (covered, with no free point near it)."""
         p2 = np.asarray(p[:2], float)
         boxes = self._blockers(p2, holders)
         g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
         if g2 is None:
-            self._wp = None
             return None
 
         def visible(a: np.ndarray, b: np.ndarray) -> bool:
             shrink = 1e-6
             return not any(segment_hits_box(a, b, lo + shrink, hi - shrink) for lo, hi in boxes)
 
-        if visible(p2, g2):
-            self._wp = None
-            if np.allclose(g2, goal[:2]):
-                return None
-            wp = np.array(goal, dtype=float)
-            wp[:2] = g2
-            return wp
         c = self.cfg.clearance_m
         nodes = [p2, g2]
-        for lo, hi in boxes:
-            for x in (lo[0] - c, hi[0] + c):
-                for y in (lo[1] - c, hi[1] + c):
-                    q = np.array([x, y])
-                    if not any(np.all(q > bl) and np.all(q < bh) for bl, bh in boxes):
-                        nodes.append(q)
+        if not visible(p2, g2):
+            for lo, hi in boxes:
+                for x in (lo[0] - c, hi[0] + c):
+                    for y in (lo[1] - c, hi[1] + c):
+                        q = np.array([x, y])
+                        if not any(np.all(q > bl) and np.all(q < bh) for bl, bh in boxes):
+                            nodes.append(q)
         m = len(nodes)
         dist = np.full(m, np.inf)
         prev = np.full(m, -1)
-        dist[1] = 0.0  # Dijkstra from the goal: dist[k] = length of the best way k -> goal
+        dist[1] = 0.0
         done = np.zeros(m, bool)
         for _ in range(m):
             k = int(np.argmin(np.where(done, np.inf, dist)))
@@ -265,25 +256,47 @@ class DeadlockRecovery:
                     alt = dist[k] + float(np.linalg.norm(nodes[k] - nodes[j]))
                     if alt < dist[j] - 1e-9:
                         dist[j], prev[j] = alt, k
-        if not np.isfinite(dist[0]):
+        return nodes, dist, prev, g2, visible
+
+    def way_length(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]) -> float:
+        """Length of the shortest way p -> goal round the holders and obstacles [m] (to the
+        nearest free point, plus the rest in a straight line, when the goal is covered). This
+        is how a mover's progress is judged: going round a blocker is progress."""
+        ways = self._ways(p, goal, holders)
+        straight = float(np.linalg.norm(np.asarray(goal[:2]) - np.asarray(p[:2])))
+        if ways is None or not np.isfinite(ways[1][0]):
+            return straight
+        g2 = ways[3]
+        return float(ways[1][0]) + float(np.linalg.norm(np.asarray(goal[:2]) - g2))
+
+    def waypoint(
+        self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
+    ) -> np.ndarray | None:
+        """Next corner of the shortest way p -> goal round the blockers (:meth:`_ways`), or None
+        if the way is straight. The previous corner is kept while it stays visible and its way
+        is within 10 % of the best, so that the mover does not hesitate between two equally
+        short ways round. A goal covered by a holder's zone is replaced by the nearest point
+        outside it (the mover waits there until the holder's own turn)."""
+        n = p.shape[0]
+        ways = self._ways(p, goal, holders)
+        if ways is None or not np.isfinite(ways[1][0]):
             self._wp = None
             return None  # boxed in: aim straight, P_i(t) and the turn timeout handle it
+        nodes, dist, prev, g2, visible = ways
+        p2 = nodes[0]
         best = int(prev[0])
-        best_len = dist[0]
         if self._wp is not None and visible(p2, self._wp):
-            # keep the current corner while its way is nearly as short
             k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
             if np.linalg.norm(nodes[k] - self._wp) < 1e-6:
                 keep = float(np.linalg.norm(p2 - self._wp)) + dist[k]
-                if keep <= 1.1 * best_len and np.linalg.norm(p2 - self._wp) > c:
+                if keep <= 1.1 * dist[0] and np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m:
                     best = k
-        wp2 = nodes[best]
         if best == 1 and np.allclose(g2, goal[:2]):
             self._wp = None
             return None
-        self._wp = wp2.copy()
+        self._wp = None if best == 1 else nodes[best].copy()
         wp = np.array(goal, dtype=float)
-        wp[:2] = wp2
+        wp[:2] = nodes[best]
         if n > 2:
             wp[2:] = p[2:]
         return wp
@@ -346,7 +359,8 @@ class DeadlockRecovery:
             if mover not in pos:
                 self._next_turn(t_s)
                 continue
-            err = float(np.linalg.norm(pos[mover] - self.goal(mover, t_s)))
+            holding = [pos[v] for v in self._order[self._turn + 1 :] if v in pos]
+            err = self.way_length(pos[mover], self.goal(mover, t_s), holding)
             self._turn_hist.append((t_s, err))
             done = (
                 err <= self.cfg.in_slot_m
@@ -371,9 +385,11 @@ class DeadlockRecovery:
                 Directive.HOLD, self.episodes, order, hold_pos_m=self._hold_pos
             )
         self._hold_pos = None
-        holders = [pos[v] for v in order[self._turn + 1 :] if v in pos]
-        wp = self.waypoint(pos[mover], self.goal(mover, t_s), holders)
-        return RecoveryDirective(Directive.MOVE, self.episodes, order, waypoint_m=wp)
+        holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
+        wp = self.waypoint(pos[mover], self.goal(mover, t_s), [pos[v] for v in holding])
+        return RecoveryDirective(
+            Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
+        )
 
     def _next_turn(self, t_s: float) -> None:
         self._turn += 1

@@ -203,6 +203,24 @@ class VehicleScheme:
         c = p.x[: self.n_axes]
         return np.stack([c - grow, c + grow])
 
+    def _holder_box(self, x: np.ndarray, p: PeerInfo) -> np.ndarray:
+        """A holding peer as a static box for the mover's P_i(t) (recovery only).
+
+        The holder flies its emergency stop around r_e, which everybody knows exactly, so the
+        mover can be planned against it as against an obstacle. The required separation is the
+        zone separation 2 hw, or, when the two are already closer than that (the dead-lock of
+        zones that overlap, where P_i(t) with (16a) can never be feasible again), the current
+        separation: the mover may not come closer, and P_i(t) makes it move away. The box is
+        shrunk by the obstacle margin that P_i(t) adds around every obstacle.
+        """
+        n = self.n_axes
+        c = p.r_e_pos_m[:n] if (p.emergency and p.r_e_pos_m is not None) else p.x[:n]
+        drift = float(np.max(np.abs(p.x[:n] - c)))  # how far the stop can still be from r_e
+        now = float(np.max(np.abs(x[:n] - c)))
+        need = min(2.0 * self.params.zone_half_width_m, now - drift - 1e-3)
+        half = max(need - self.params.obstacle_margin_m + drift, 1e-3)
+        return np.stack([c - half, c + half])
+
     def _emergency_u(self, x: np.ndarray) -> np.ndarray:
         r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
         return self.design.controller.u(x, r_e)
@@ -244,6 +262,17 @@ class VehicleScheme:
         # 1) graph (12) over the peers with a usable, fresh state
         usable = [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
         stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
+        # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
+        directive = None
+        holder_boxes: list[np.ndarray] = []
+        if self.recovery is not None:
+            directive = self.recovery.update(t_s, x[:n], {p.id: p.x[:n] for p in usable})
+            if directive.kind is Directive.HOLD:
+                return self._hold(t_s, x, directive, ())
+            if directive.holders:
+                held = [p for p in usable if p.id in directive.holders]
+                usable = [p for p in usable if p.id not in directive.holders]
+                holder_boxes = [self._holder_box(x, p) for p in held]
         positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
         rhc = self.scenario.rhc
         rows = select_neighbours(
@@ -257,13 +286,6 @@ class VehicleScheme:
         )
         nbrs = [usable[r - 1] for r in rows]
         nb_ids = tuple(p.id for p in nbrs)
-
-        # dead-lock recovery (Section IV): may make this vehicle hold, or give it a detour
-        directive = None
-        if self.recovery is not None:
-            directive = self.recovery.update(t_s, x[:n], {p.id: p.x[:n] for p in usable})
-            if directive.kind is Directive.HOLD:
-                return self._hold(t_s, x, directive, nb_ids)
 
         # hybrid speed relaxation (V-A): only while in formation with an unchanged neighbour set
         relax = False
@@ -279,6 +301,8 @@ class VehicleScheme:
             self._formation_since_s = None
 
         obstacles = self._obstacles
+        if holder_boxes:
+            obstacles = np.concatenate([obstacles, np.stack(holder_boxes)])
         if stale:
             obstacles = np.concatenate(
                 [obstacles, np.stack([self._stale_obstacle(p) for p in stale])]
