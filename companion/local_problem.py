@@ -739,6 +739,13 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
             impossible = np.zeros_like(impossible)
             guaranteed = np.zeros_like(guaranteed)
         any_g = guaranteed.any(axis=2)
+        if pref is not None:
+            # right of way: a guaranteed pair/step is fixed only if the preferred side is
+            # guaranteed or impossible; otherwise choosing it could still save its cost
+            mi = np.arange(L.shape[0])[:, None]
+            ki = np.arange(L.shape[1])[None, :]
+            pr = np.asarray(pref)[:, None]
+            any_g &= guaranteed[mi, ki, pr] | impossible[mi, ki, pr]
         free = ~impossible & ~any_g[..., None]
         # sum rows
         if p.exactly_one_side:
@@ -761,9 +768,10 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
                 col_ub[bcols[m_i, k, s_fix]] = 1.0
                 if eps_cols is not None:
                     col_ub[eps_cols[m_i, k]] = 0.0
-        # free sides: row active with M = c - L
-        M = c_req - L_use
-        row_lb[rows[free]] = L_use[free]
+        # free sides: row active with M = c - L (kept >= 1e-3 for a side already guaranteed;
+        # the row lower bound c - M keeps "b = 1 <=> side holds" exact)
+        M = np.maximum(c_req - L_use, 1e-3)
+        row_lb[rows[free]] = (c_req - M)[free]
         rows_c.append(rows[free])
         cols_c.append(bcols[free])
         vals_c.append(-M[free])

@@ -389,3 +389,31 @@ def test_three_dimensional_cross_check():
                     d = np.max(np.abs(res.states_self[k, :3] - res.states_neighbours[j, k, :3]))
                     assert d >= 2 * HW - 1e-6
     assert SolveStatus.OPTIMAL in statuses
+
+
+def test_pruning_and_dive_never_change_the_optimum():
+    """Pruned + dive + own B&B against every binary free in plain HiGHS, closing pairs."""
+    fast = LocalProblem(PARAMS, 2, 1)
+    plain = LocalProblem(dataclasses.replace(PARAMS, prune=False, lp_dive=False), 2, 1)
+    rng = np.random.default_rng(21)
+    n_cmp = 0
+    for _ in range(60):
+        p = np.array([[0.0, 0.0], *rng.uniform(-9, 9, (2, 2))])
+        v = np.clip(-0.4 * p + rng.normal(0, 0.3, (3, 2)), -1.25, 1.25)  # closing on self
+        v[0] = rng.uniform(-1.0, 1.0, 2)
+        x = np.hstack([p, v])
+        lo = rng.uniform(-10, 10, 2)
+        inp = make_input(
+            x[0],
+            x[1:],
+            slot_self=rng.uniform(-6, 6, 2),
+            slot_nb=rng.uniform(-6, 6, (2, 2)),
+            obstacles=[[lo, lo + 2.0]],
+            ids=(5, 2, 9),
+        )
+        ra, rb = fast.solve(inp), plain.solve(inp)
+        assert ra.status is rb.status
+        if ra.feasible:
+            n_cmp += 1
+            assert ra.objective == pytest.approx(rb.objective, rel=1e-7, abs=1e-7)
+    assert n_cmp >= 12
