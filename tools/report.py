@@ -406,10 +406,14 @@ def pairwise_separation(run: RunData) -> tuple[list[tuple[int, int]], np.ndarray
     return pairs, np.linalg.norm(P[:, ia] - P[:, ib], axis=2)
 
 
-def emergency_intervals(mode_col: np.ndarray, t_s: np.ndarray, period_s: float):
-    """Intervals [(start_s, length_s)] where one vehicle's logic state is 1."""
+def emergency_intervals(
+    mode_col: np.ndarray, t_s: np.ndarray, period_s: float, mask: np.ndarray | None = None
+):
+    """Intervals [(start_s, length_s)] where one vehicle's logic state is 1 (and ``mask``)."""
     out = []
     em = np.asarray(mode_col) == EMERGENCY
+    if mask is not None:
+        em &= np.asarray(mask, bool)
     k = 0
     while k < len(em):
         if em[k]:
@@ -603,9 +607,14 @@ def plot_mode_timeline(run: RunData, path: Path) -> Path:
     for k in range(nv):
         y = nv - 1 - k
         ax.broken_barh([(float(run.t_s[0]), t_end - run.t_s[0])], (y - 0.3, 0.6), color="#d8ecd8")
-        iv = emergency_intervals(run.mode[:, k], run.t_s, run.period_s)
+        # holds ordered by the dead-lock recovery are logic state 1 too, drawn apart
+        hold = run.reason[:, k] == "recovery_hold"
+        iv = emergency_intervals(run.mode[:, k], run.t_s, run.period_s, ~hold)
         if iv:
             ax.broken_barh(iv, (y - 0.3, 0.6), color="red", label=None)
+        ivh = emergency_intervals(run.mode[:, k], run.t_s, run.period_s, hold)
+        if ivh:
+            ax.broken_barh(ivh, (y - 0.3, 0.6), color="#f0a0d0", label=None)
         for rsn, (mk, c) in _REASON_STYLE.items():
             hit = run.reason[:, k] == rsn
             if hit.any():
@@ -614,7 +623,8 @@ def plot_mode_timeline(run: RunData, path: Path) -> Path:
     ax.set_yticks(range(nv))
     labels = []
     for k, vid in enumerate(run.ids):
-        n_ev = len(emergency_intervals(run.mode[:, k], run.t_s, run.period_s))
+        hold = run.reason[:, k] == "recovery_hold"
+        n_ev = len(emergency_intervals(run.mode[:, k], run.t_s, run.period_s, ~hold))
         labels.append(f"UAV {vid} ({n_ev} ev)")
     ax.set_yticklabels(labels[::-1])
     ax.set_xlim(run.t_s[0], t_end)
@@ -623,6 +633,7 @@ def plot_mode_timeline(run: RunData, path: Path) -> Path:
     handles = [
         Rectangle((0, 0), 1, 1, color="#d8ecd8", label="nominal"),
         Rectangle((0, 0), 1, 1, color="red", label="emergency"),
+        Rectangle((0, 0), 1, 1, color="#f0a0d0", label="recovery hold"),
     ]
     for rsn in sorted(seen):
         mk, c = _REASON_STYLE[rsn]
@@ -635,7 +646,14 @@ def plot_mode_timeline(run: RunData, path: Path) -> Path:
         fontsize=8,
         frameon=False,
     )
-    total = sum(len(emergency_intervals(run.mode[:, k], run.t_s, run.period_s)) for k in range(nv))
+    total = sum(
+        len(
+            emergency_intervals(
+                run.mode[:, k], run.t_s, run.period_s, run.reason[:, k] != "recovery_hold"
+            )
+        )
+        for k in range(nv)
+    )
     ax.set_title(f"{run.name}: logic state per vehicle ({total} emergency events)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
