@@ -30,6 +30,7 @@ import math
 import os
 import select
 import signal
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -70,6 +71,7 @@ __all__ = [
     "CheckReport",
     "check_autopilot",
     "decode_step_record",
+    "quantize_time",
     "STEP_NAME",
     "STEP_FIELDS",
     "REASONS",
@@ -99,6 +101,25 @@ STEP_FIELDS = {
     "step": 39,  # k
 }
 _MAX_IDS = 8
+
+
+def quantize_time(t: float) -> float:
+    """Team time on the tlog's 4 us grid (the stamp's low 2 bits are the link id)."""
+    return (int(round(t * 1e6)) & ~3) / 1e6
+
+
+_HEAVY_MODULES = ("cvxpy", "matplotlib", "tqdm", "hypothesis", "pytest")
+
+
+def _vm_rss_kb() -> int | None:
+    try:
+        with open(f"/proc/{os.getpid()}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -361,6 +382,7 @@ class StepCore:
         self._H = np.asarray(self.design.xi_v.H, dtype=float).reshape(-1, self.n)
         self._h = np.asarray(self.design.xi_v.h, dtype=float).reshape(-1)
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
+        self._u_prev = np.zeros(self.n)
 
     def reset_plan(self) -> None:
         """Forget the previous plan (warm start) and the emergency latch: after a link loss
@@ -368,6 +390,12 @@ class StepCore:
         self.scheme = VehicleScheme(
             self.scenario, self.index, design=self.design, cache=self.scheme.cache
         )
+        self._u_prev = np.zeros(self.n)
+
+    def set_last_command(self, u: np.ndarray) -> None:
+        """The acceleration actually commanded at the last step (n,) (a re-run sets the
+        recorded one)."""
+        self._u_prev = np.asarray(u, dtype=float).reshape(self.n).copy()
 
     def feed(self, msg: Any, now_s: float) -> None:
         """One received message (autopilot or peer) at team time ``now_s``."""
@@ -410,26 +438,39 @@ class StepCore:
             )
         return out
 
-    def step(self, k: int, now_s: float) -> tuple[StepResult, np.ndarray, float]:
-        """Scheme step ``k`` (scheme time k Ts) at team time ``now_s``.
+    def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
+        """Scheme step ``k`` (scheme time k Ts), for the scheduled team time ``t_ref_s``.
+
+        Everything is brought to ``t_ref_s``, as ``formation sim`` has it at step k: the own
+        state is predicted from its receive time with the model (1) and the last commanded
+        acceleration (|dt| is a few ms: the stream period plus the loop's lateness), the peers
+        are dead-reckoned to it. Only ``t_ref_s`` and the receive stamps enter, so a re-run
+        from the tlog reproduces the step.
 
         Returns
         -------
         (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
         """
         n = self.n
-        st = self.own_state()
-        if st is None or not st[2] <= self.max_state_age_s:
+        try:
+            st = self.adapter.state()
+        except StateUnavailable:
+            st = None
+        dt = math.inf if st is None else t_ref_s - st.received_at_s
+        if st is None or not abs(dt) <= self.max_state_age_s:
             x = np.full(2 * n, np.nan)
-            age = math.inf if st is None else st[2]
             self.bad_state_steps += 1
             self.consecutive_bad += 1
         else:
-            x = np.concatenate([st[0][:n], self.project_velocity(st[1][:n])])
-            age = st[2]
+            u = self._u_prev
+            p = st.pos_ned_m[:n] + st.vel_ned_m_s[:n] * dt + 0.5 * u * dt * dt
+            v = st.vel_ned_m_s[:n] + u * dt
+            x = np.concatenate([p, self.project_velocity(v)])
             self.consecutive_bad = 0
-        res = self.scheme.step(k * self.period_s, x, self.peer_infos(now_s))
-        return res, x, age
+        res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
+        if np.all(np.isfinite(res.u)):
+            self._u_prev = np.asarray(res.u, dtype=float).copy()
+        return res, x, abs(dt)
 
     def accel_ned(self, res: StepResult) -> np.ndarray:
         """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""
@@ -595,7 +636,8 @@ class CompanionRuntime:
             ap_link.set_tlog(tlog)
             team_link.set_tlog(tlog)
         self.origin = team_origin_of(scenario)
-        self.ap = make_adapter(options.flavour, ap_link, self.origin, clock=clock.now)
+        self._rx_t: float | None = None
+        self.ap = make_adapter(options.flavour, ap_link, self.origin, clock=self._adapter_now)
         self.core = StepCore(
             scenario, options.vehicle_index, self.ap, design, options.max_state_age_s
         )
@@ -613,6 +655,13 @@ class CompanionRuntime:
         self.ready = False
 
     # -- helpers ----------------------------------------------------------------------------
+    def _adapter_now(self) -> float:
+        return self.clock.now() if self._rx_t is None else self._rx_t
+
+    def tlog_now(self) -> float:
+        """Stamp for tlog records (a hair above the frozen receive time: int() in the writer)."""
+        return self.clock.now() if self._rx_t is None else self._rx_t + 1e-7
+
     @staticmethod
     def _fd(link: Link) -> int | None:
         fd = getattr(link.conn, "fd", None)
@@ -666,12 +715,18 @@ class CompanionRuntime:
                 self.clock.sleep_until(deadline)
 
     def _drain(self) -> None:
-        for link in (self.ap_link, self.team_link):
-            for _ in range(1000):
-                m = link.recv(None, 0.0)
-                if m is None:
-                    break
-                self.core.feed(m, self.clock.now())
+        # the receive time of each message is frozen (4 us grid) for both its tlog stamp and
+        # what the adapter / peer table store, so that a re-run sees the very same times
+        try:
+            for link in (self.ap_link, self.team_link):
+                for _ in range(1000):
+                    self._rx_t = quantize_time(self.clock.now())
+                    m = link.recv(None, 0.0)
+                    if m is None:
+                        break
+                    self.core.feed(m, self._rx_t)
+        finally:
+            self._rx_t = None
         if self.stats.first_heartbeat_wall is None and self.ap._hb is not None:  # noqa: SLF001
             self.stats.first_heartbeat_wall = time.monotonic()
 
@@ -688,11 +743,20 @@ class CompanionRuntime:
         )
         self._mark_setpoint()
 
-    def _broadcast(self, now: float) -> None:
-        st = self.core.own_state()
-        if st is None:
+    def _broadcast(self, now: float, x: np.ndarray | None = None) -> None:
+        """UTM_GLOBAL_POSITION (+ HEARTBEAT at 1 Hz). With ``x`` (2 n,) the state at ``now``
+        (a step's); else the latest autopilot state stamped with its receive time."""
+        try:
+            st = self.ap.state()
+        except StateUnavailable:
             return
-        pos, vel, _ = st
+        pos, vel = st.pos_ned_m.copy(), st.vel_ned_m_s.copy()
+        if x is None:
+            now = st.received_at_s
+        elif np.all(np.isfinite(x)):
+            pos[: self.n], vel[: self.n] = x[: self.n], x[self.n :]
+        else:
+            return
         r = self._last_result
         emergency = r is not None and r.mode is Mode.EMERGENCY
         nxt = pos.copy()
@@ -744,6 +808,8 @@ class CompanionRuntime:
             "first_setpoint_after_heartbeat_s": fs,
             "bad_state_steps": self.core.bad_state_steps,
             "velocity_projections": self.core.velocity_projections,
+            "heavy_modules": sorted(m for m in _HEAVY_MODULES if m in sys.modules),
+            "vm_rss_kb": _vm_rss_kb(),
             "autopilot": c.__dict__,
             "team_link": self.team_link.counters().__dict__,
             "autopilot_link": self.ap_link.counters().__dict__,
@@ -987,7 +1053,7 @@ class CompanionRuntime:
                 k = int(math.floor((now - self.t0) / ts + 1e-9))
                 sched = self.t0 + k * ts
                 late = now - sched
-            now_us = int(now * 1e6)
+            now_us = int(round(sched * 1e6))
             res, x, age = self.core.step(k, now_us * 1e-6)
             self._last_result = res
             accel = self.core.accel_ned(res)
@@ -1001,7 +1067,7 @@ class CompanionRuntime:
             late_ms = 1e3 * self.clock.wall_s(late)
             if self.tlog is not None:
                 self.tlog.write_msg(self.core.record(k, now_us, res, x, age, late_ms))
-            self._broadcast(now)
+            self._broadcast(now_us * 1e-6, x)
             self.stats.late_ms.append(late_ms)
             self.stats.steps += 1
             k_last = k
@@ -1060,9 +1126,12 @@ def open_runtime(
     from mavlink_bridge.signing import SigningConfig
 
     vid = scenario.vehicles[options.vehicle_index].id
-    tlog = TlogWriter(tlog_path, wall_clock=clock.now) if tlog_path else None
+    stamp: list[Callable[[], float]] = [clock.now]
+    tlog = TlogWriter(tlog_path, wall_clock=lambda: stamp[0]()) if tlog_path else None
     ap_link = open_connection(autopilot_url, source_system=vid)
     team_link = open_connection(
         peers_url, source_system=vid, signing=SigningConfig(key) if key is not None else None
     )
-    return CompanionRuntime(scenario, options, ap_link, team_link, clock, tlog, design)
+    rt = CompanionRuntime(scenario, options, ap_link, team_link, clock, tlog, design)
+    stamp[0] = rt.tlog_now
+    return rt

@@ -122,6 +122,7 @@ def launch(
     control_port: int | None = None,
     on_ready=None,
     tau_s: float | None = None,
+    airborne: bool = False,
 ) -> LaunchResult:
     """Fly ``config`` with one OS process per companion; returns the summary.
 
@@ -148,6 +149,8 @@ def launch(
     tau_s : float, optional
         SITL inner-loop lag; default the config's ``inner_loop_tau_s`` (the plant ``formation
         sim`` flies, 0 = ideal double integrator).
+    airborne : bool
+        Start the SITL vehicles in the air at their configured state (no arm/take-off).
     on_ready : callable(dict), optional
         Called once flying with ``{"procs": {id: Popen}, "t0_s", "clock_ref", ...}`` (tests).
 
@@ -193,7 +196,8 @@ def launch(
                 str(out / "sitl_status.json"),
                 "--tau",
                 str(scenario.model.inner_loop_tau_s if tau_s is None else tau_s),
-            ],
+            ]
+            + (["--airborne"] if airborne else []),
             out / "sitl.log",
         )
         procs.append(sitl)

@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--key", default=None, help="team signing key file")
     p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
     p.add_argument("--ready-timeout", type=float, default=90.0)
+    p.add_argument("--airborne", action="store_true", help="SITL vehicles start in the air")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
     if not (a.speedup > 0 and math.isfinite(a.speedup)):
@@ -54,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             key_file=a.key,
             setpoint_mode=a.setpoint,
             ready_timeout_s=a.ready_timeout,
+            airborne=a.airborne,
         )
     except ConfigError as e:
         print(f"formation launch: {e}", file=sys.stderr)

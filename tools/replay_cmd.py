@@ -9,7 +9,8 @@ tlog-backed :class:`mavlink_bridge.connection.Link` and fed to the same
 :class:`companion.runtime.StepCore` that flew; each step record's time and index drive a scheme
 step, and the acceleration produced is compared with the setpoint that was sent. Prints the
 maximum difference; exit 1 if it exceeds ``--tolerance`` on the comparable steps (a step whose
-live solve stopped at the time limit is not comparable: a faster re-run finds a better point).
+live solve stopped at the time limit is not comparable: a faster re-run finds a better point; nor
+is the step after it, which starts from another warm start).
 The config defaults to ``scenario.toml`` next to the tlog, the vehicle to the tlog's step records.
 """
 
@@ -92,6 +93,7 @@ def rerun_tlog(
         ManualClock,
         StepCore,
         decode_step_record,
+        quantize_time,
         team_origin_of,
     )
     from mavlink_bridge.autopilot import MASK_ACCEL, make_adapter
@@ -113,6 +115,7 @@ def rerun_tlog(
     diffs: list[float] = []
     compared = 0
     mism = 0
+    prev_ok = True
     try:
         while True:
             m = link.recv(None, 0.0)
@@ -120,7 +123,7 @@ def rerun_tlog(
                 if link.eof:
                     break
                 continue
-            clock.t = float(getattr(m, "_timestamp", clock.t))
+            clock.t = quantize_time(float(getattr(m, "_timestamp", clock.t)))
             ours = m.get_srcSystem() == vehicle_id and m.get_srcComponent() == COMPANION_COMPID
             if not ours:
                 core.feed(m, clock.t)
@@ -137,7 +140,16 @@ def rerun_tlog(
                 rec = decode_step_record(m, n)
                 clock.t = rec.now_s
                 res, _, _ = core.step(rec.k, rec.now_s)
-                ok = sent is not None and rec.reason != "timeout" and rec.solve_ms < 900 * limit
+                # the own-state prediction uses the acceleration that was commanded (an input
+                # recorded in the tlog), not the re-run's: one non-comparable step must not
+                # leak into the next steps' states
+                if np.all(np.isfinite(rec.u)):
+                    core.set_last_command(rec.u)
+                live_ok = rec.reason != "timeout" and rec.solve_ms < 900 * limit
+                # a step right after a time-limited one starts from another warm start, and
+                # the MIP gap (mip_rel_gap) lets HiGHS stop at another near-optimal point
+                ok = sent is not None and live_ok and prev_ok
+                prev_ok = live_ok
                 if ok:
                     d = float(np.max(np.abs(res.u - sent)))
                     diffs.append(d)
