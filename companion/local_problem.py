@@ -58,9 +58,49 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
   otherwise the side that separates them now. Each non-preferred binary of the pair costs
   ``w_right_of_way`` per step, so i's prediction of j agrees with j's own plan more often.
 
-Speed techniques, measured one at a time (tools/bench_milp.py, planar N = 10, 2 neighbours, 2
-obstacles, 200 paper-scenario states, time limit off, shared 2-core machine): see
-``SPEED_TABLE`` below, filled from the measurements reported with the commit.
+Solving (``LocalProblem.solve``): bounds, row bounds, binary costs and the big-M coefficients of
+the free binaries are changed in batches (``changeColsBounds``, ``changeRowsBounds``,
+``changeColsCost``, one ``changeCoeff`` per free binary); fixed binaries are declared continuous
+(``changeColsIntegrality``). Then
+
+1. the LP relaxation (every column continuous): infeasible => P_i(t) is infeasible; else a valid
+   lower bound;
+2. rounding: each free disjunction takes its largest side; the LP with those sides fixed is a
+   feasible point; if it is within ``mip_rel_gap`` of the bound it is optimal: done;
+3. otherwise a depth-first branch and bound on the disjunctions (children = the sides of the
+   first fractional disjunction, HiGHS as the LP solver, pruning at ``mip_rel_gap``), up to
+   ``max_bnb_lps`` LPs; beyond that HiGHS MIP is run from the incumbent (or, without one, from
+   the shifted previous plan offered through ``setSolution``).
+
+The answer depends only on the instance (tests: warm vs cold, pruned vs plain HiGHS, cvxpy).
+The time limit counts HiGHS time over all these runs (Python overhead, about 1 ms, is not
+counted); with an incumbent at the limit the result is FEASIBLE with its gap, else TIMEOUT.
+
+Speed techniques, measured one at a time (``tools/bench_milp.py``, planar, N = 10, 2 neighbours,
+2 obstacles, 120 states from a closed-loop run of the paper scenario, time limit off, min of 3
+solves per state, ms, on the shared 2-core machine under load 2-4 from other jobs, so absolute
+figures are inflated about 2x; read the columns against each other):
+
+=====================================================================  =====  =====  ======
+variant (cumulative)                                                   p50    p95    max
+=====================================================================  =====  =====  ======
+1 textbook: constant M, every binary free, sum b >= 1, HiGHS defaults   24.9  104.5   471
+2 + reachable-set big-M per side and step                                19.8  142.7   619
+3 + pruning (impossible sides fixed 0, guaranteed pairs fixed): 360 -> 11 free binaries
+                                                                         23.3  196.0   863
+4 + exactly one side (symmetry breaking)                                 19.1  101.9   957
+5 + HiGHS primal heuristics off (RINS, RENS, FJ, shifting, ...)          13.8   59.5   241
+6 + LP bound and rounding before the MIP                                  3.4   67.0   185
+7 + own disjunctive branch and bound on HiGHS LPs (default)               3.6   53.7   660
+=====================================================================  =====  =====  ======
+
+On an earlier instance set from the same scenario (a quieter machine) the same steps gave
+p50/p95 30.8/155 -> 15.2/96 -> 16.5/98 -> 14.1/98 -> 11.0/43 -> 3.3/50 -> 2.4/23 ms. Also
+measured: presolve off for the LPs and HiGHS heuristics on within the default are within the
+noise; offering the shifted previous plan as a MIP start does not pay (HiGHS completes the start
+with a sub-MIP); changing integrality of fixed binaries to continuous is within the noise (kept:
+it is needed for the LP steps anyway). Constant-M vs reachable-set M matters little for HiGHS
+(its presolve tightens M from the bounds) but it is what makes pruning possible.
 
 Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiGHS).
 """
@@ -95,10 +135,7 @@ log = logging.getLogger(__name__)
 
 _INF = highspy.kHighsInf
 
-SPEED_TABLE = """
-See the report of issue 3 (local MILP) for the measured table; summary (p95 ms, reused model):
-textbook constant big-M, no pruning                                 -> see tools/bench_milp.py
-"""
+SPEED_TABLE = __doc__[__doc__.index("Speed techniques") :]
 
 
 class SolveStatus(enum.Enum):
@@ -235,7 +272,16 @@ class LocalInput:
 
 @dataclass(frozen=True)
 class SolverStats:
-    """HiGHS statistics of one solve."""
+    """Statistics of one solve.
+
+    ``solve_time_s`` HiGHS time over all runs of this solve; ``nodes`` HiGHS B&B nodes when the
+    HiGHS MIP ran, else the LPs of the own branch and bound (0: closed by the root rounding);
+    ``mip_gap`` relative gap of the returned point (inf without a bound); ``objective`` (22)
+    including the constant costs of emergency neighbours; ``n_binaries`` all binaries of the
+    structure, ``n_binaries_free`` those not fixed by pruning; ``warm_started`` the shifted
+    previous plan was offered to HiGHS; ``model_status`` HiGHS's status string when HiGHS MIP
+    decided, else the status value.
+    """
 
     status: SolveStatus
     solve_time_s: float
