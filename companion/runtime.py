@@ -255,6 +255,8 @@ class RuntimeOptions:
         Own state older than this is not used (BAD_STATE step).
     state_lpn_hz : float
         Requested LOCAL_POSITION_NED rate.
+    stream_rates_hz : dict
+        Other SET_MESSAGE_INTERVAL requests at start-up (message name -> Hz).
     stop_s : float
         Velocity-zero setpoints streamed for this long when stopping [clock s].
     """
@@ -272,6 +274,11 @@ class RuntimeOptions:
     max_state_age_s: float = 0.5
     state_lpn_hz: float = 50.0
     stop_s: float = 1.0
+    # what else the companion asks for: a heartbeat it can rely on, and less of what it does
+    # not read (PX4's onboard link sends ATTITUDE at 100 Hz, GLOBAL_POSITION_INT at 50 Hz)
+    stream_rates_hz: dict = field(
+        default_factory=lambda: {"HEARTBEAT": 1.0, "ATTITUDE": 5.0, "GLOBAL_POSITION_INT": 5.0}
+    )
     staging_kp: float = 1.0
     staging_v_max_m_s: float = 2.0
     ready_tolerance_m: float = 0.3
@@ -391,6 +398,19 @@ class StepCore:
             self.scenario, self.index, design=self.design, cache=self.scheme.cache
         )
         self._u_prev = np.zeros(self.n)
+
+    def warm_up(self, t_ref_s: float) -> None:
+        """Build and solve P_i(t) once from the current state on a throw-away scheme that
+        shares the model cache, so that step 0 does not pay for building the HiGHS model."""
+        try:
+            st = self.adapter.state()
+        except StateUnavailable:
+            return
+        n = self.n
+        x = np.concatenate([st.pos_ned_m[:n], st.vel_ned_m_s[:n]])
+        VehicleScheme(self.scenario, self.index, design=self.design, cache=self.scheme.cache).step(
+            0.0, x, self.peer_infos(t_ref_s)
+        )
 
     def set_last_command(self, u: np.ndarray) -> None:
         """The acceleration actually commanded at the last step (n,) (a re-run sets the
@@ -846,7 +866,7 @@ class CompanionRuntime:
             "the autopilot HEARTBEAT",
         )
         ap.wait_heartbeat(1.0)
-        ap.request_streams({"LOCAL_POSITION_NED": o.state_lpn_hz, "HEARTBEAT": 1.0})
+        ap.request_streams(dict(o.stream_rates_hz, LOCAL_POSITION_NED=o.state_lpn_hz))
         if not ap.request_origin(timeout_s=2.0):
             self._wait_for(
                 lambda: ap.local_origin() is not None,
@@ -932,6 +952,7 @@ class CompanionRuntime:
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> ExitCode:
         """Fly; returns the exit code (the tlog is flushed on every path)."""
+        self.write_status()
         try:
             return self._run()
         except _Stop as e:
@@ -1027,6 +1048,7 @@ class CompanionRuntime:
                     ready_since = ready_since if ready_since is not None else now
                     if not ready_printed:
                         ready_printed = True
+                        self.core.warm_up(now)
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s
