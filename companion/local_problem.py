@@ -108,6 +108,7 @@ Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiG
 from __future__ import annotations
 
 import enum
+import heapq
 import logging
 import math
 from dataclasses import dataclass, field
@@ -217,9 +218,10 @@ class LocalProblemParams:
     exactly_one_side: bool = True  # False: sum b >= 1
     highs_heuristics: bool = False  # HiGHS primal heuristics (RINS, RENS, FJ, ...)
     lp_dive: bool = True  # LP bound + rounding before branch and bound
-    lp_presolve: bool = True  # presolve for the LPs of the dive / branch and bound (measured)
+    lp_presolve: bool = False  # presolve for the re-solved LPs (off: simplex hot start)
     root_lp_presolve: bool = True  # presolve for the root LP relaxation
     branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
+    search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
 
     def __post_init__(self) -> None:
@@ -1195,9 +1197,15 @@ class LocalProblem:
 
         # stack entries: (fixed member index list, parent bound)
         stack: list[tuple[tuple[int, ...], float, np.ndarray | None]] = [((), z_root, x_root)]
+        heap: list = []  # best-first once an incumbent exists (search = "hybrid")
+        counter = 0
         finished = True
-        while stack:
-            fixed, parent_z, x_node = stack.pop()
+        while stack or heap:
+            if stack:
+                fixed, parent_z, x_node = stack.pop()
+            else:
+                parent_z, _, fixed = heapq.heappop(heap)
+                x_node = None
             if parent_z >= cutoff():
                 continue
             if x_node is None:
@@ -1245,6 +1253,11 @@ class LocalProblem:
                         best_g, best_val = mem, mx
             sides = best_g[np.argsort(-bv[best_g], kind="stable")]
             sides = sides[ub0[sides] > 0.5]
+            if p.search == "hybrid" and inc_x is not None:
+                for gi in sides:
+                    counter += 1
+                    heapq.heappush(heap, (z, counter, fixed + (int(gi),)))
+                continue
             for gi in sides[::-1]:  # best side popped first
                 stack.append((fixed + (int(gi),), z, None))
         h.changeColsBounds(len(free_b), free_b, lb0, ub0)
@@ -1306,6 +1319,8 @@ class LocalProblem:
             x = np.asarray(h.getSolution().col_value)
             obj = float(info.objective_function_value)
             gap = float(info.mip_gap)
+            if status is SolveStatus.OPTIMAL and not (math.isfinite(gap) and gap >= 0.0):
+                gap = 0.0  # a pure LP (every binary fixed by pruning) solved to optimality
         elif status is SolveStatus.TIMEOUT and inc_x is not None:
             gap = max(float(info.mip_dual_bound), bound) if has_sol else bound
             gap = (inc_obj - gap) / max(1.0, abs(inc_obj)) if math.isfinite(gap) else math.inf
@@ -1318,7 +1333,7 @@ class LocalProblem:
             x,
             obj,
             gap,
-            int(info.mip_node_count),
+            max(int(info.mip_node_count), 0),  # -1 when HiGHS saw a pure LP
             used,
             warm,
             h.modelStatusToString(ms),
