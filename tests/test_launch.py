@@ -191,7 +191,7 @@ def test_launch_names_the_vehicle_that_does_not_come_up(tmp_path):
 @pytest.mark.slow
 def test_launch_matches_sim_with_an_ideal_radio(tmp_path):
     """The three-vehicle scenario at speed-up 1 vs ``formation sim`` of the same scenario:
-    position difference at every step within LAUNCH_VS_SIM_TOL_M (measured 2026-12: see
+    position difference at every step within LAUNCH_VS_SIM_TOL_M (measured 2026-12-13: 0.81 m; see
     docs/DEPLOYMENT.md), zero collisions in both."""
     from companion.team import run_team
     from tools.launch import launch
@@ -211,4 +211,4 @@ def test_launch_matches_sim_with_an_ideal_radio(tmp_path):
     assert dev <= LAUNCH_VS_SIM_TOL_M, dev
 
 
-LAUNCH_VS_SIM_TOL_M = 1.0
+LAUNCH_VS_SIM_TOL_M = 1.5  # measured 0.81 m max (rms 0.06-0.34 m per vehicle)

@@ -45,7 +45,9 @@ def _rss_kb(pid: int) -> int | None:
     return None
 
 
-def bench_companion(quick: bool = False, flavour: str = "px4", base_port: int = 34540) -> dict:
+def bench_companion(
+    quick: bool = False, flavour: str = "px4", base_port: int = 34540, nice: int = 0
+) -> dict:
     """Run the benchmark; returns the figures (prints nothing).
 
     Parameters
@@ -55,6 +57,10 @@ def bench_companion(quick: bool = False, flavour: str = "px4", base_port: int = 
     flavour : {"px4", "ardupilot"}
     base_port : int
         SITL base port; the radio hub uses ``base_port + 100``.
+    nice : int
+        Niceness of the companion processes (docs/DEPLOYMENT.md runs them at -5; negative
+        values need the privilege). On a machine shared with other work the loop lateness is
+        mostly wake-up latency behind other processes: compare 0 and -5.
     """
     from companion.config import load_scenario
     from companion.runtime import STEP_FIELDS
@@ -99,7 +105,11 @@ def bench_companion(quick: bool = False, flavour: str = "px4", base_port: int = 
                 "--duration", str(duration),
             ]  # fmt: skip
             procs[v.id] = subprocess.Popen(
-                cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+                cmd,
+                cwd=REPO,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None,
             )
 
         def status(vid):
@@ -171,9 +181,12 @@ def bench_companion(quick: bool = False, flavour: str = "px4", base_port: int = 
         "heavy_modules_in_companion": sorted(heavy),
         "sitl_overruns": world.overruns,
         "cpu_count": os.cpu_count(),
+        "nice": nice,
+        "load_average_1min_at_end": os.getloadavg()[0],
         "tmp": str(tmp),
     }
 
 
 if __name__ == "__main__":
-    print(json.dumps(bench_companion(quick="--quick" in sys.argv), indent=2))
+    nice = -5 if "--nice" in sys.argv else 0
+    print(json.dumps(bench_companion(quick="--quick" in sys.argv, nice=nice), indent=2))
