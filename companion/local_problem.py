@@ -78,29 +78,28 @@ counted); with an incumbent at the limit the result is FEASIBLE with its gap, el
 
 Speed techniques, measured one at a time (``tools/bench_milp.py``, planar, N = 10, 2 neighbours,
 2 obstacles, 120 states from a closed-loop run of the paper scenario, time limit off, min of 3
-solves per state, ms, on the shared 2-core machine under load 2-4 from other jobs, so absolute
-figures are inflated about 2x; read the columns against each other):
+solves per state, ms; shared 2-core machine under load 4-5 from other jobs, so absolute figures
+are inflated about 2x: read the rows against each other; objectives agree to the MIP gap):
 
-=====================================================================  =====  =====  ======
+=====================================================================  =====  =====  =====
 variant (cumulative)                                                   p50    p95    max
-=====================================================================  =====  =====  ======
-1 textbook: constant M, every binary free, sum b >= 1, HiGHS defaults   24.9  104.5   471
-2 + reachable-set big-M per side and step                                19.8  142.7   619
-3 + pruning (impossible sides fixed 0, guaranteed pairs fixed): 360 -> 11 free binaries
-                                                                         23.3  196.0   863
-4 + exactly one side (symmetry breaking)                                 19.1  101.9   957
-5 + HiGHS primal heuristics off (RINS, RENS, FJ, shifting, ...)          13.8   59.5   241
-6 + LP bound and rounding before the MIP                                  3.4   67.0   185
-7 + own disjunctive branch and bound on HiGHS LPs (default)               3.6   53.7   660
-=====================================================================  =====  =====  ======
+=====================================================================  =====  =====  =====
+1 textbook: constant M, every binary free (341), sum b >= 1, HiGHS      34.0  175.1  432
+2 + reachable-set big-M per side and step                                25.4  103.8  306
+3 + pruning (impossible sides fixed 0, guaranteed pairs fixed): 15 free  14.2   85.8  145
+4 + exactly one side (symmetry breaking)                                 22.4  124.8  253
+5 + HiGHS primal heuristics off (RINS, RENS, FJ, shifting, ...)          16.7   67.2   91
+6 + LP bound and rounding before the MIP                                  6.5   80.6  116
+7 + own disjunctive branch and bound, depth-first, LP presolve            6.1   57.9   76
+8 + best-first after the first incumbent, LPs hot-started (default)       2.5   32.4   48
+=====================================================================  =====  =====  =====
 
-On an earlier instance set from the same scenario (a quieter machine) the same steps gave
-p50/p95 30.8/155 -> 15.2/96 -> 16.5/98 -> 14.1/98 -> 11.0/43 -> 3.3/50 -> 2.4/23 ms. Also
-measured: presolve off for the LPs and HiGHS heuristics on within the default are within the
-noise; offering the shifted previous plan as a MIP start does not pay (HiGHS completes the start
-with a sub-MIP); changing integrality of fixed binaries to continuous is within the noise (kept:
-it is needed for the LP steps anyway). Constant-M vs reachable-set M matters little for HiGHS
-(its presolve tightens M from the bounds) but it is what makes pruning possible.
+Earlier runs on other instance sets from the same scenario gave the same ordering (e.g. 30.8/155
+-> 15.2/96 -> 16.5/98 -> 14.1/98 -> 11.0/43 -> 3.3/50 -> 2.4/23 ms p50/p95 for 1..7). Also
+measured: HiGHS heuristics back on within the default: no change (32.5 ms p95); offering the
+shifted previous plan as a MIP start does not pay (see tools/bench_milp.py and the issue
+report); declaring fixed binaries continuous: within the noise (kept, the LP steps need it).
+Exactly-one-side is noise for HiGHS alone but makes the own B&B's children a partition.
 
 Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiGHS).
 """

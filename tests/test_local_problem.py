@@ -417,3 +417,11 @@ def test_pruning_and_dive_never_change_the_optimum():
             n_cmp += 1
             assert ra.objective == pytest.approx(rb.objective, rel=1e-7, abs=1e-7)
     assert n_cmp >= 12
+
+
+def test_time_limit_is_per_solve_not_cumulative():
+    """HiGHS's clock accumulates over runs of one model; the limit must apply per solve."""
+    prob = LocalProblem(dataclasses.replace(PARAMS, time_limit_s=0.05), 1, 0)
+    inp = make_input([0.0, 0.0, 0.5, 0.0], [[0.0, 9.0, 0.0, 0.0]], slot_self=(3.0, 0.0))
+    statuses = [prob.solve(inp).status for _ in range(80)]  # > 0.05 s of solver time in total
+    assert statuses.count(SolveStatus.OPTIMAL) >= 78, statuses
