@@ -1080,9 +1080,10 @@ class LocalProblem:
             h.setOptionValue("presolve", want)
             self._presolve_now = want
         t0 = h.getRunTime()
-        # HiGHS compares time_limit with the run time accumulated over ALL runs of this Highs
-        # object (checked: 5 runs of 0.1 ms each hit a 0.5 ms limit), so the limit is t0 + budget
-        h.setOptionValue("time_limit", t0 + budget_s if math.isfinite(budget_s) else _INF)
+        # time_limit applies to each run() (measured on HiGHS 1.16: 8 runs of a hard MIP with
+        # time_limit 0.02 each stop at ~20 ms although getRunTime() accumulates; with the limit
+        # offset by getRunTime() the runs took 24, 45, 94, 184, 403 ... ms). Per-run budget.
+        h.setOptionValue("time_limit", budget_s if math.isfinite(budget_s) else _INF)
         h.run()
         return h.getRunTime() - t0
 

@@ -425,3 +425,24 @@ def test_time_limit_is_per_solve_not_cumulative():
     inp = make_input([0.0, 0.0, 0.5, 0.0], [[0.0, 9.0, 0.0, 0.0]], slot_self=(3.0, 0.0))
     statuses = [prob.solve(inp).status for _ in range(80)]  # > 0.05 s of solver time in total
     assert statuses.count(SolveStatus.OPTIMAL) >= 78, statuses
+
+
+def test_time_limit_does_not_grow_over_solves():
+    """Measured on HiGHS 1.16: time_limit is per run(); an offset by the accumulated run time
+    (getRunTime) would let each later solve run longer (a real-time bug); check it does not."""
+    params = dataclasses.replace(PARAMS, lp_dive=False, highs_heuristics=True, time_limit_s=0.01)
+    prob = LocalProblem(params, 2, 2)
+    inp = make_input(
+        [33.08, 3.84, 0.91, -0.03],
+        [[27.78, 0.54, 1.26, -0.01], [26.81, 7.63, 0.94, 0.03]],
+        slot_self=(6.096, 3.81),
+        slot_nb=[(12.192, 0.0), (0.0, 7.62)],
+        ref0=(26.88, 0.0),
+        ref_vel=(0.914, 0.0),
+        obstacles=[[[3.05, -14.02], [7.32, -11.58]], [[4.88, 11.58], [9.14, 14.02]]],
+        ids=(5, 3, 6),
+    )
+    unlimited = LocalProblem(dataclasses.replace(params, time_limit_s=float("inf")), 2, 2)
+    assert unlimited.solve(inp).stats.solve_time_s > 0.03  # hard enough to hit the limit
+    times = [prob.solve(inp).stats.solve_time_s for _ in range(12)]
+    assert max(times) < 0.06, times
