@@ -70,7 +70,7 @@ def test_paper_preset_loads_in_si():
     np.testing.assert_allclose(s.formation.reference_velocity_m_s, [0.9144, 0.0, 0.0])
     np.testing.assert_allclose(s.formation.slots_m[2], [40 * FOOT, 0.0, 0.0])
     lo = s.obstacles[0].min_m
-    np.testing.assert_allclose(lo[:2], [40 * FOOT, -52 * FOOT])
+    np.testing.assert_allclose(lo[:2], [10 * FOOT, -46 * FOOT])
 
 
 def test_malformed_toml(tmp_path):

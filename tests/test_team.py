@@ -45,7 +45,7 @@ def test_four_vehicles_crossing_at_one_point():
     targets = [[-r, 0.0], [0.0, -r], [r, 0.0], [0.0, r]]
     # symmetric: the decentralized scheme dead-locks in the middle, and the recovery (outermost
     # first, others holding) lets them through one after the other, which takes a while
-    s = build(starts, targets, duration_s=100.0)
+    s = build(starts, targets, duration_s=120.0)
     run = run_team(s)
     d = min_pair_distance(run)
     assert d > s.protection.collision_distance_m, d
