@@ -296,15 +296,14 @@ def test_leaving_control_mode_stops_commanding(team_factory, flavour, mode):
     # no setpoint after the first autopilot heartbeat that showed the other mode
     recs = list(read_tlog(team.tlog(1), types=["HEARTBEAT", "SET_POSITION_TARGET_LOCAL_NED"]))
     ctrl = (6 << 16) if flavour == "px4" else 4
-    i_left = next(
+    hbs = [
         i
         for i, r in enumerate(recs)
-        if r.msg.get_type() == "HEARTBEAT"
-        and r.msg.get_srcComponent() == 1
-        and i > 0
-        and any(q.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for q in recs[:i])
-        and r.msg.custom_mode != ctrl
-    )
+        if r.msg.get_type() == "HEARTBEAT" and r.msg.get_srcComponent() == 1
+    ]
+    i_ctrl = next(i for i in hbs if recs[i].msg.custom_mode == ctrl)
+    i_left = next(i for i in hbs if i > i_ctrl and recs[i].msg.custom_mode != ctrl)
+    assert any(r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for r in recs[i_ctrl:i_left])
     assert not any(r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" for r in recs[i_left:])
     # the companion did not switch the mode back
     time.sleep(1.0)
@@ -402,12 +401,14 @@ def test_garbled_forged_unsigned_packets_are_dropped_and_counted(team_factory, t
     # the real, signed peer kept arriving and no forged state got in
     assert st["peers"].get("accepted", 0) > 20
     assert "jump" not in st["peers"]
+    origin = team_origin_of(team.scenario)
     far = [
         r
         for r in read_tlog(team.tlog(2), types=["UTM_GLOBAL_POSITION"])
-        if r.msg.get_srcSystem() == 1 and r.msg.flight_state == mavlink.UTM_FLIGHT_STATE_EMERGENCY
+        if r.msg.get_srcSystem() == 1
+        and origin.to_ned(r.msg.lat * 1e-7, r.msg.lon * 1e-7, r.msg.alt * 1e-3)[0] > 300.0
     ]
-    assert not far
+    assert not far  # the injected states (400 m north) never got past the link
     # the loop kept its period through it all
     assert team.steps(2) >= int(8.0 / 0.2) - 2
 
