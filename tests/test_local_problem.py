@@ -446,3 +446,21 @@ def test_time_limit_does_not_grow_over_solves():
     assert unlimited.solve(inp).stats.solve_time_s > 0.03  # hard enough to hit the limit
     times = [prob.solve(inp).stats.solve_time_s for _ in range(12)]
     assert max(times) < 0.06, times
+
+
+def test_warm_start_with_every_binary_pruned_never_times_out_later():
+    """Regression: a far neighbour in emergency prunes every binary; warm-started solves of such
+    an instance must keep solving after the solver clock has passed the time limit."""
+    params = dataclasses.replace(PARAMS, time_limit_s=0.01)
+    prob = LocalProblem(params, 1, 0)
+    inp = make_input([4.6, 4.9, 0.6, 1.1], [[9.3, -0.2, -0.3, -0.2]], slot_self=(14.0, 0.0))
+    inp = dataclasses.replace(
+        inp,
+        neighbour_emergency=np.array([True]),
+        neighbour_r_e=np.array([[9.4, -0.1, 0.0, 0.0]]),
+    )
+    first = prob.solve(inp)
+    assert first.feasible and first.stats.n_binaries_free == 0
+    statuses = [prob.solve(inp, warm_start=first).status for _ in range(300)]
+    assert prob.h.getRunTime() > 0.01  # the accumulated clock is past the limit
+    assert all(st is SolveStatus.OPTIMAL for st in statuses), statuses[-5:]
