@@ -179,7 +179,7 @@ def test_launch_names_the_vehicle_that_does_not_come_up(tmp_path):
             duration_s=2.0,
             base_port=_free_base(3),
             team_port=_free_base(3),
-            ready_timeout_s=15.0,
+            ready_timeout_s=8.0,
             extra_companion_args={3: ["--autopilot", f"udpin:127.0.0.1:{dead}"]},
         )
     # nothing left running: every child was terminated
@@ -190,25 +190,30 @@ def test_launch_names_the_vehicle_that_does_not_come_up(tmp_path):
 @pytest.mark.sitl
 @pytest.mark.slow
 def test_launch_matches_sim_with_an_ideal_radio(tmp_path):
-    """The three-vehicle scenario at speed-up 1 vs ``formation sim`` of the same scenario:
-    position difference at every step within LAUNCH_VS_SIM_TOL_M (measured 2026-12-13: 0.81 m; see
-    docs/DEPLOYMENT.md), zero collisions in both."""
-    from companion.team import run_team
+    """The three-vehicle scenario through launch at speed-up 1 (same plant, ideal radio) vs
+    ``formation sim``: positions at every step of the first 8 s (the joining manoeuvre, until
+    the first dead-lock-recovery decision) within JOIN_TOL_M; zero collisions in both.
+
+    Measured 2026-12-13: 0.13 m over the first 8 s, 0.81 m over the 20 s (later, a solve that
+    meets its time limit under load can take another discrete decision; the whole-run figure
+    is reported, not asserted).
+    """
+    from companion.team import run_team, summarize
     from tools.launch import launch
 
     res = launch(THREE, tmp_path, speedup=1.0, duration_s=20.0, base_port=_free_base(3),
                  team_port=_free_base(3))  # fmt: skip
     sim = run_team(load_scenario(THREE), duration_s=20.0)
-    rows = {}
-    for vid in (1, 2, 3):
+    devs = []
+    for k, vid in enumerate((1, 2, 3)):
         lines = (tmp_path / f"vehicle_{vid}.csv").read_text().splitlines()[1:]
-        rows[vid] = np.array([[float(x) for x in ln.split(",")[1:3]] for ln in lines])
-    dev = max(
-        float(np.max(np.linalg.norm(rows[v] - sim.pos_m[: len(rows[v]), k, :2], axis=1)))
-        for k, v in enumerate((1, 2, 3))
-    )
-    assert res.summary["collisions"] == 0
-    assert dev <= LAUNCH_VS_SIM_TOL_M, dev
+        p = np.array([[float(x) for x in ln.split(",")[1:3]] for ln in lines])
+        devs.append(np.linalg.norm(p - sim.pos_m[: len(p), k, :2], axis=1))
+    join = max(float(d[:40].max()) for d in devs)
+    whole = max(float(d.max()) for d in devs)
+    assert res.summary["collisions"] == 0 and summarize(sim)["collisions"] == 0
+    assert join <= JOIN_TOL_M, (join, whole)
+    print(f"launch vs sim: first 8 s {join:.3f} m, 20 s {whole:.3f} m")
 
 
-LAUNCH_VS_SIM_TOL_M = 1.5  # measured 0.81 m max (rms 0.06-0.34 m per vehicle)
+JOIN_TOL_M = 0.3  # measured 0.13 m (speed-up 1); 0.43-0.63 m at speed-up 2 under load

@@ -10,6 +10,7 @@ coming back; SIGINT and SIGTERM mid-flight (tlog readable by mavlogdump to the l
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -476,3 +477,58 @@ def test_walk_tlog_counts_records(tmp_path):
             w.write_msg(m)
     assert walk_tlog(tmp_path / "x.tlog") == (5, (tmp_path / "x.tlog").stat().st_size)
     assert struct.calcsize(">Q") == 8
+
+
+def test_nan_and_absurd_autopilot_state_is_ignored_and_counted(team_factory):
+    team = team_factory([1], duration_s=6.0)
+    team.start()
+    ep = team.world.endpoints[0]
+    fake = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)  # "the autopilot", forged
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for k in range(30):
+            bad = (math.nan, 1e9)[k % 2]
+            m = fake.local_position_ned_encode(10_000 + k, bad, 0.0, -10.0, 0.0, 0.0, 0.0)
+            s.sendto(bytes(m.pack(fake)), ("127.0.0.1", ep.port))
+            time.sleep(0.03)
+    finally:
+        s.close()
+    codes = team.join(30)
+    assert codes[1] == 0, team.outputs
+    st = team.status(1)
+    assert st["autopilot"]["state_invalid"] >= 25
+    assert st["bad_state_steps"] == 0  # the real stream kept the state fresh
+    assert team.steps(1) >= int(6.0 / 0.2) - 2
+
+
+def test_check_mode_reports_without_arming(team_factory, tmp_path):
+    from sitl.world import World
+
+    scenario = load_scenario(CONFIG)
+    base = free_base(1)
+    world = World(scenario, "px4", base_port=base, n_vehicles=1)
+    stop = threading.Event()
+    th = threading.Thread(target=world.run, kwargs={"speedup": 1.0, "stop": stop}, daemon=True)
+    th.start()
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "companion", CONFIG, "--vehicle", "1", "--check",
+             "--autopilot", world.endpoints[0].pymavlink_url],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "ok   heartbeat sysid=1" in r.stdout and "check: OK" in r.stdout
+        assert "LOCAL_POSITION_NED (frame LOCAL_NED) at" in r.stdout
+        assert not world.autopilot(1).armed
+        assert world.autopilot(1).counters.setpoints_ok == 0
+    finally:
+        stop.set()
+        th.join(5)
+        world.close()
+    dead = free_base(1)
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "companion", CONFIG, "--vehicle", "1", "--check",
+         "--check-timeout", "1", "--autopilot", f"udpin:127.0.0.1:{dead}"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 3 and "FAIL heartbeat" in r.stdout

@@ -40,6 +40,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default=None, help="team signing key file (MAVLink 2 signing)")
     p.add_argument("--tlog", default=None, help="tlog to write (default: vehicle_<id>.tlog)")
     p.add_argument("--check", action="store_true", help="check the autopilot and exit (no arming)")
+    p.add_argument("--check-timeout", type=float, default=10.0, help="--check heartbeat wait [s]")
     p.add_argument("--speedup", type=float, default=1.0, help="clock speed-up (SITL)")
     p.add_argument("--clock-ref", default=None, help="MONO:UTC shared team clock reference")
     p.add_argument("--duration", type=float, default=None, help="scheme seconds to fly, then stop")
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.check:
             link = open_connection(ap_url, source_system=args.vehicle)
             ap = make_adapter(args.flavour, link, team_origin_of(scenario), clock=clock.now)
-            rep = check_autopilot(ap, clock)
+            rep = check_autopilot(ap, clock, timeout_s=args.check_timeout)
             for line in rep.lines:
                 print(line)
             print("check: OK" if rep.ok else "check: FAILED")
