@@ -46,6 +46,7 @@ __all__ = [
     "VARIANTS",
     "bench_techniques",
     "techniques_markdown",
+    "clean_options",
     "centralized_markdown",
     "main",
 ]
@@ -107,6 +108,9 @@ def _row(run: TeamRun, wall_s: float, per_period_ms: np.ndarray | None = None) -
         "solve_ms": sm["solve_time_ms"],
         "wall_s": wall_s,
     }
+    first = [r[0] for r in run.reason]  # centralized: the same for every vehicle
+    row["steps_infeasible_v0"] = first.count("infeasible")
+    row["steps_timeout_v0"] = first.count("timeout")
     if per_period_ms is not None:  # the centralized solve: one per period
         row["solve_ms"] = {
             "p50": float(np.percentile(per_period_ms, 50)),
@@ -178,6 +182,22 @@ VARIANTS: dict[str, tuple[tuple[str, object], ...]] = {
 }
 
 
+def clean_options():
+    """The default randomization with every disturbance off (no wind, inner-loop lag, sensor
+    noise, peer delay or loss): geometry (starts, headings, shapes, obstacles) only."""
+    from companion.randomize import RandomizeOptions
+
+    z = (0.0, 0.0)
+    return RandomizeOptions(
+        wind_gust_m_s2=z,
+        inner_loop_tau_s=z,
+        position_noise_m=z,
+        velocity_noise_m_s=z,
+        peer_delay_steps=(0, 0),
+        peer_loss=z,
+    )
+
+
 def _variant_row(agg: dict, wall_s: float) -> dict:
     e = agg["emergency"]
     return {
@@ -218,6 +238,7 @@ def bench_techniques(
     out: str | Path | None = None,
     extra_baseline_seeds: Sequence[int] = (),
     progress: bool = False,
+    options=None,
 ) -> dict:
     """Each Section V technique on and off on one fixed Monte-Carlo set.
 
@@ -233,6 +254,8 @@ def bench_techniques(
         Campaign directories go to ``out/<variant>``; default a temporary directory.
     extra_baseline_seeds : sequence of int
         Also fly the baseline on these other seeds (other sets): the spread between sets.
+    options : RandomizeOptions, optional
+        Default ``RandomizeOptions()`` (the default randomization); see :func:`clean_options`.
 
     Returns
     -------
@@ -255,13 +278,23 @@ def bench_techniques(
         "base": base.name,
         "variants": {},
         "baseline_other_seeds": {},
+        "options": "default" if options is None else repr(options),
     }
 
     def one(name: str, changes, sd: int, d: Path) -> dict:
         fly = functools.partial(fly_variant, rhc_changes=changes)
         t0 = time.perf_counter()
         agg = run_campaign(
-            base, runs, sd, jobs, d, duration_s=duration_s, progress=progress, plot=False, fly=fly
+            base,
+            runs,
+            sd,
+            jobs,
+            d,
+            duration_s=duration_s,
+            options=options,
+            progress=progress,
+            plot=False,
+            fly=fly,
         )
         agg["_mean_ttf"] = _mean_ttf(d)
         row = _variant_row(agg, time.perf_counter() - t0)
@@ -350,6 +383,22 @@ def _local_problem_rev() -> str:
         return "?"
 
 
+def _local_problem_state() -> dict:
+    """Commit of companion/local_problem.py, whether the working tree differs from it, and the
+    file's content hash (the code actually imported)."""
+    import hashlib
+
+    f = ROOT / "companion" / "local_problem.py"
+    dirty = subprocess.run(
+        ["git", "diff", "--quiet", "--", "companion/local_problem.py"], cwd=ROOT, check=False
+    ).returncode
+    return {
+        "commit": _local_problem_rev(),
+        "working_tree_modified": bool(dirty),
+        "sha256_12": hashlib.sha256(f.read_bytes()).hexdigest()[:12],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m tools.bench_techniques")
     sub = ap.add_subparsers(dest="what", required=True)
@@ -365,11 +414,13 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--extra-seeds", type=int, nargs="*", default=())
     t.add_argument("--out", default=None)
     t.add_argument("--json", default=None)
+    t.add_argument("--clean", action="store_true", help="no disturbances (clean_options)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from tools.bench import machine
 
     t0 = time.perf_counter()
+    rev_start = _local_problem_state()
     if args.what == "centralized":
         res = bench_centralized(quick=args.quick)
         md = centralized_markdown(res)
@@ -383,11 +434,13 @@ def main(argv: list[str] | None = None) -> int:
             out=args.out,
             extra_baseline_seeds=args.extra_seeds,
             progress=True,
+            options=clean_options() if args.clean else None,
         )
         md = techniques_markdown(res)
     meta = {
         "machine": machine(),
-        "local_problem_rev": _local_problem_rev(),
+        "local_problem_rev_start": rev_start,
+        "local_problem_rev": _local_problem_state(),
         "total_wall_s": time.perf_counter() - t0,
     }
     print(md)
