@@ -188,6 +188,47 @@ def test_launch_names_the_vehicle_that_does_not_come_up(tmp_path):
 
 
 @pytest.mark.sitl
+def test_ctrl_c_stops_every_child_and_still_writes_the_run_dir(tmp_path):
+    """Ctrl-C in a terminal: SIGINT to the launcher's whole process group."""
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    team_port = _free_base(3)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "launch", str(THREE), "--out", str(out),
+         "--speedup", "2", "--duration", "60", "--base-port", str(_free_base(3)),
+         "--team-port", str(team_port)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        end = time.monotonic() + 60
+        while not (out / "start.json").exists():
+            assert p.poll() is None and time.monotonic() < end, p.communicate()
+            time.sleep(0.1)
+        time.sleep(5.0)  # flying
+        os.killpg(p.pid, signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, stdout + stderr
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert left.stdout.strip() == ""  # SITL and companions (their command lines name DIR)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sk:
+        sk.bind(("127.0.0.1", team_port))  # the radio hub's port is free again
+    s = json.loads((out / "summary.json").read_text())
+    assert s["launch"]["interrupted"] and s["collisions"] == 0
+    assert all(c == 0 for c in s["launch"]["exit_codes"].values())  # companions stopped cleanly
+    assert 0 < s["steps"] < 300
+    for vid in (1, 2, 3):
+        sps = list(read_tlog(out / f"vehicle_{vid}.tlog", types=["SET_POSITION_TARGET_LOCAL_NED"]))
+        assert sps[-1].msg.type_mask == 3527  # each braked
+
+
+@pytest.mark.sitl
 @pytest.mark.slow
 def test_launch_matches_sim_with_an_ideal_radio(tmp_path):
     """The three-vehicle scenario through launch at speed-up 1 (same plant, ideal radio) vs

@@ -4,7 +4,7 @@ Starts the SITL world, a team-link radio hub and one companion process per vehic
 127.0.0.1, flies the scenario, stops everything on completion or Ctrl-C, and writes the run
 directory (per-vehicle tlogs, vehicle_<id>.csv, summary.json with the keys of ``formation sim``,
 scenario.toml, design.json) that ``formation report DIR`` reads. Exit status: 0 clean, 3 a
-collision, 1 a launch failure (the message names the vehicle), 2 bad arguments.
+collision, 1 a launch failure (the message names the vehicle), 2 bad arguments, 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"formation launch: {e}", file=sys.stderr)
         return 1
     print_summary(res.summary, Path(a.out))
+    if res.summary["launch"]["interrupted"]:
+        print("formation launch: interrupted (companions braked and stopped)", file=sys.stderr)
+        return 130
     bad = {k: v for k, v in res.exit_codes.items() if v != 0}
     if bad:
         print(f"formation launch: companions exited with {bad}", file=sys.stderr)
