@@ -58,9 +58,48 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
   otherwise the side that separates them now. Each non-preferred binary of the pair costs
   ``w_right_of_way`` per step, so i's prediction of j agrees with j's own plan more often.
 
-Speed techniques, measured one at a time (tools/bench_milp.py, planar N = 10, 2 neighbours, 2
-obstacles, 200 paper-scenario states, time limit off, shared 2-core machine): see
-``SPEED_TABLE`` below, filled from the measurements reported with the commit.
+Solving (``LocalProblem.solve``): bounds, row bounds, binary costs and the big-M coefficients of
+the free binaries are changed in batches (``changeColsBounds``, ``changeRowsBounds``,
+``changeColsCost``, one ``changeCoeff`` per free binary); fixed binaries are declared continuous
+(``changeColsIntegrality``). Then
+
+1. the LP relaxation (every column continuous): infeasible => P_i(t) is infeasible; else a valid
+   lower bound;
+2. rounding: each free disjunction takes its largest side; the LP with those sides fixed is a
+   feasible point; if it is within ``mip_rel_gap`` of the bound it is optimal: done;
+3. otherwise a depth-first branch and bound on the disjunctions (children = the sides of the
+   first fractional disjunction, HiGHS as the LP solver, pruning at ``mip_rel_gap``), up to
+   ``max_bnb_lps`` LPs; beyond that HiGHS MIP is run from the incumbent (or, without one, from
+   the shifted previous plan offered through ``setSolution``).
+
+The answer depends only on the instance (tests: warm vs cold, pruned vs plain HiGHS, cvxpy).
+The time limit counts HiGHS time over all these runs (Python overhead, about 1 ms, is not
+counted); with an incumbent at the limit the result is FEASIBLE with its gap, else TIMEOUT.
+
+Speed techniques, measured one at a time (``tools/bench_milp.py``, planar, N = 10, 2 neighbours,
+2 obstacles, 120 states from a closed-loop run of the paper scenario, time limit off, min of 3
+solves per state, ms; shared 2-core machine under load 4-5 from other jobs, so absolute figures
+are inflated about 2x: read the rows against each other; objectives agree to the MIP gap):
+
+=====================================================================  =====  =====  =====
+variant (cumulative)                                                   p50    p95    max
+=====================================================================  =====  =====  =====
+1 textbook: constant M, every binary free (341), sum b >= 1, HiGHS      34.0  175.1  432
+2 + reachable-set big-M per side and step                                25.4  103.8  306
+3 + pruning (impossible sides fixed 0, guaranteed pairs fixed): 15 free  14.2   85.8  145
+4 + exactly one side (symmetry breaking)                                 22.4  124.8  253
+5 + HiGHS primal heuristics off (RINS, RENS, FJ, shifting, ...)          16.7   67.2   91
+6 + LP bound and rounding before the MIP                                  6.5   80.6  116
+7 + own disjunctive branch and bound, depth-first, LP presolve            6.1   57.9   76
+8 + best-first after the first incumbent, LPs hot-started (default)       2.5   32.4   48
+=====================================================================  =====  =====  =====
+
+Earlier runs on other instance sets from the same scenario gave the same ordering (e.g. 30.8/155
+-> 15.2/96 -> 16.5/98 -> 14.1/98 -> 11.0/43 -> 3.3/50 -> 2.4/23 ms p50/p95 for 1..7). Also
+measured: HiGHS heuristics back on within the default: no change (32.5 ms p95); offering the
+shifted previous plan as a MIP start does not pay (see tools/bench_milp.py and the issue
+report); declaring fixed binaries continuous: within the noise (kept, the LP steps need it).
+Exactly-one-side is noise for HiGHS alone but makes the own B&B's children a partition.
 
 Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiGHS).
 """
@@ -68,6 +107,7 @@ Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiG
 from __future__ import annotations
 
 import enum
+import heapq
 import logging
 import math
 from dataclasses import dataclass, field
@@ -95,10 +135,7 @@ log = logging.getLogger(__name__)
 
 _INF = highspy.kHighsInf
 
-SPEED_TABLE = """
-See the report of issue 3 (local MILP) for the measured table; summary (p95 ms, reused model):
-textbook constant big-M, no pruning                                 -> see tools/bench_milp.py
-"""
+SPEED_TABLE = __doc__[__doc__.index("Speed techniques") :]
 
 
 class SolveStatus(enum.Enum):
@@ -180,9 +217,10 @@ class LocalProblemParams:
     exactly_one_side: bool = True  # False: sum b >= 1
     highs_heuristics: bool = False  # HiGHS primal heuristics (RINS, RENS, FJ, ...)
     lp_dive: bool = True  # LP bound + rounding before branch and bound
-    lp_presolve: bool = True  # presolve for the LPs of the dive / branch and bound (measured)
+    lp_presolve: bool = False  # presolve for the re-solved LPs (off: simplex hot start)
     root_lp_presolve: bool = True  # presolve for the root LP relaxation
     branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
+    search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
 
     def __post_init__(self) -> None:
@@ -235,7 +273,16 @@ class LocalInput:
 
 @dataclass(frozen=True)
 class SolverStats:
-    """HiGHS statistics of one solve."""
+    """Statistics of one solve.
+
+    ``solve_time_s`` HiGHS time over all runs of this solve; ``nodes`` HiGHS B&B nodes when the
+    HiGHS MIP ran, else the LPs of the own branch and bound (0: closed by the root rounding);
+    ``mip_gap`` relative gap of the returned point (inf without a bound); ``objective`` (22)
+    including the constant costs of emergency neighbours; ``n_binaries`` all binaries of the
+    structure, ``n_binaries_free`` those not fixed by pruning; ``warm_started`` the shifted
+    previous plan was offered to HiGHS; ``model_status`` HiGHS's status string when HiGHS MIP
+    decided, else the status value.
+    """
 
     status: SolveStatus
     solve_time_s: float
@@ -739,6 +786,13 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
             impossible = np.zeros_like(impossible)
             guaranteed = np.zeros_like(guaranteed)
         any_g = guaranteed.any(axis=2)
+        if pref is not None:
+            # right of way: a guaranteed pair/step is fixed only if the preferred side is
+            # guaranteed or impossible; otherwise choosing it could still save its cost
+            mi = np.arange(L.shape[0])[:, None]
+            ki = np.arange(L.shape[1])[None, :]
+            pr = np.asarray(pref)[:, None]
+            any_g &= guaranteed[mi, ki, pr] | impossible[mi, ki, pr]
         free = ~impossible & ~any_g[..., None]
         # sum rows
         if p.exactly_one_side:
@@ -761,9 +815,10 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
                 col_ub[bcols[m_i, k, s_fix]] = 1.0
                 if eps_cols is not None:
                     col_ub[eps_cols[m_i, k]] = 0.0
-        # free sides: row active with M = c - L
-        M = c_req - L_use
-        row_lb[rows[free]] = L_use[free]
+        # free sides: row active with M = c - L (kept >= 1e-3 for a side already guaranteed;
+        # the row lower bound c - M keeps "b = 1 <=> side holds" exact)
+        M = np.maximum(c_req - L_use, 1e-3)
+        row_lb[rows[free]] = (c_req - M)[free]
         rows_c.append(rows[free])
         cols_c.append(bcols[free])
         vals_c.append(-M[free])
@@ -1025,9 +1080,19 @@ class LocalProblem:
             h.setOptionValue("presolve", want)
             self._presolve_now = want
         t0 = h.getRunTime()
-        # HiGHS compares time_limit with the run time accumulated over ALL runs of this Highs
-        # object (checked: 5 runs of 0.1 ms each hit a 0.5 ms limit), so the limit is t0 + budget
-        h.setOptionValue("time_limit", t0 + budget_s if math.isfinite(budget_s) else _INF)
+        # HiGHS 1.16 has two clocks (both measured): the MIP branch and bound applies time_limit
+        # to each run() (8 runs of a hard MIP with time_limit 0.02 each stop at ~20 ms; offset by
+        # getRunTime() they took 24, 45, 94, 184, 403 ... ms), but an LP, and a MIP that presolve
+        # reduces to an LP, is checked against the run time accumulated over ALL runs of the
+        # object (once that passed the limit, every such solve "timed out" after 4 us). So LPs
+        # get the offset limit, the MIP the per-run one.
+        if not math.isfinite(budget_s):
+            limit = _INF
+        elif relaxation:
+            limit = t0 + budget_s
+        else:
+            limit = budget_s
+        h.setOptionValue("time_limit", limit)
         h.run()
         return h.getRunTime() - t0
 
@@ -1089,6 +1154,10 @@ class LocalProblem:
                 return self._make(
                     SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, n_lps, used
                 )
+        if not len(free_b):
+            # every binary fixed by pruning: P_i(t) is an LP, solved as one (see _run's clocks)
+            used += self._run(max(budget - used, 1e-6), relaxation=True)
+            return self._result_from_mip(data, False, used, None, math.inf, -math.inf)
         warm = False
         if inc_x is not None:
             h.setSolution(self._full_solution(inc_x))
@@ -1141,9 +1210,15 @@ class LocalProblem:
 
         # stack entries: (fixed member index list, parent bound)
         stack: list[tuple[tuple[int, ...], float, np.ndarray | None]] = [((), z_root, x_root)]
+        heap: list = []  # best-first once an incumbent exists (search = "hybrid")
+        counter = 0
         finished = True
-        while stack:
-            fixed, parent_z, x_node = stack.pop()
+        while stack or heap:
+            if stack:
+                fixed, parent_z, x_node = stack.pop()
+            else:
+                parent_z, _, fixed = heapq.heappop(heap)
+                x_node = None
             if parent_z >= cutoff():
                 continue
             if x_node is None:
@@ -1191,6 +1266,11 @@ class LocalProblem:
                         best_g, best_val = mem, mx
             sides = best_g[np.argsort(-bv[best_g], kind="stable")]
             sides = sides[ub0[sides] > 0.5]
+            if p.search == "hybrid" and inc_x is not None:
+                for gi in sides:
+                    counter += 1
+                    heapq.heappush(heap, (z, counter, fixed + (int(gi),)))
+                continue
             for gi in sides[::-1]:  # best side popped first
                 stack.append((fixed + (int(gi),), z, None))
         h.changeColsBounds(len(free_b), free_b, lb0, ub0)
@@ -1252,6 +1332,8 @@ class LocalProblem:
             x = np.asarray(h.getSolution().col_value)
             obj = float(info.objective_function_value)
             gap = float(info.mip_gap)
+            if status is SolveStatus.OPTIMAL and not (math.isfinite(gap) and gap >= 0.0):
+                gap = 0.0  # a pure LP (every binary fixed by pruning) solved to optimality
         elif status is SolveStatus.TIMEOUT and inc_x is not None:
             gap = max(float(info.mip_dual_bound), bound) if has_sol else bound
             gap = (inc_obj - gap) / max(1.0, abs(inc_obj)) if math.isfinite(gap) else math.inf
@@ -1264,7 +1346,7 @@ class LocalProblem:
             x,
             obj,
             gap,
-            int(info.mip_node_count),
+            max(int(info.mip_node_count), 0),  # -1 when HiGHS saw a pure LP
             used,
             warm,
             h.modelStatusToString(ms),
@@ -1321,6 +1403,12 @@ class LocalProblem:
         """
         st, p = self.st, self.params
         n, N = st.n, st.N
+        if not len(data.free_cols):
+            # Nothing to choose: every binary is fixed by pruning. Measured on HiGHS 1.16: a
+            # partial MIP start on such a model makes HiGHS complete it under the time limit of
+            # the run time accumulated over all runs, so after ~time_limit of solver time every
+            # warm-started solve "timed out" within 0.3 ms (289 of 300 solves).
+            return False
         if prev.inputs_self is None or prev.inputs_neighbours is None:
             return False
         if prev.inputs_neighbours.shape[0] != st.n_nb:
