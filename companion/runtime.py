@@ -1048,7 +1048,9 @@ class CompanionRuntime:
                     ready_since = ready_since if ready_since is not None else now
                     if not ready_printed:
                         ready_printed = True
-                        self.core.warm_up(now)
+                        t_w = quantize_time(now)
+                        self._note(f"warmup {round(t_w * 1e6)}")
+                        self.core.warm_up(t_w)
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s

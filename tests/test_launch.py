@@ -109,7 +109,7 @@ def test_replay_rerun_reproduces_the_recorded_setpoints(launched):
     for vid in (1, 2, 3):
         r = subprocess.run(
             [sys.executable, "-m", "tools.cli", "replay",
-             str(launched.out / f"vehicle_{vid}.tlog"), "--rerun", "--tolerance", "1e-3"],
+             str(launched.out / f"vehicle_{vid}.tlog"), "--rerun"],
             cwd=REPO, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr

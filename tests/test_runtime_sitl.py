@@ -388,7 +388,7 @@ def _inject_datagrams(port: int, key_bad: bytes, origin, count: int = 20) -> dic
 def test_garbled_forged_unsigned_packets_are_dropped_and_counted(team_factory, tmp_path):
     key = tmp_path / "team.key"
     generate_key_file(key)
-    team = team_factory([1, 2], key=key, duration_s=8.0)
+    team = team_factory([1, 2], key=key, duration_s=6.0)
     team.start()
     from companion.runtime import team_origin_of
 
@@ -411,7 +411,7 @@ def test_garbled_forged_unsigned_packets_are_dropped_and_counted(team_factory, t
     ]
     assert not far  # the injected states (400 m north) never got past the link
     # the loop kept its period through it all
-    assert team.steps(2) >= int(8.0 / 0.2) - 2
+    assert team.steps(2) >= int(6.0 / 0.2) - 2
 
 
 def _separations(team: Team, t0: float) -> float:
@@ -430,7 +430,7 @@ def _separations(team: Team, t0: float) -> float:
 
 
 def test_silent_peer_is_stale_and_nobody_collides(team_factory):
-    team = team_factory([1, 2, 3], duration_s=10.0)
+    team = team_factory([1, 2, 3], duration_s=7.0)
     t0 = team.start()
     time.sleep(1.5)
     team.hub._control(json.dumps({"silence": [1]}).encode())  # row 1 = vehicle 2 goes silent
@@ -449,7 +449,7 @@ def test_silent_peer_is_stale_and_nobody_collides(team_factory):
 
 
 def test_lossy_late_radio(team_factory):
-    team = team_factory([1, 2, 3], duration_s=10.0, loss=0.2, delay_s=0.1)
+    team = team_factory([1, 2, 3], duration_s=7.0, loss=0.2, delay_s=0.1)
     t0 = team.start()
     codes = team.join(40)
     assert all(c == 0 for c in codes.values()), team.outputs

@@ -10,7 +10,10 @@ tlog-backed :class:`mavlink_bridge.connection.Link` and fed to the same
 step, and the acceleration produced is compared with the setpoint that was sent. Prints the
 maximum difference; exit 1 if it exceeds ``--tolerance`` on the comparable steps (a step whose
 live solve stopped at the time limit is not comparable: a faster re-run finds a better point; nor
-is the step after it, which starts from another warm start).
+is the step after it, which starts from another warm start). Most steps agree to 1e-7 m/s^2;
+where P_i(t) has several optimal vertices, a HiGHS model that solved other (time-limited)
+steps before may return another one: up to 0.01 m/s^2 was seen, hence the default tolerance
+0.02 m/s^2, with the logic state compared exactly.
 The config defaults to ``scenario.toml`` next to the tlog, the vehicle to the tlog's step records.
 """
 
@@ -133,6 +136,8 @@ def rerun_tlog(
                 sent = np.array([m.afx, m.afy, m.afz])[:n] if m.type_mask == MASK_ACCEL else None
             elif typ == "STATUSTEXT" and "plan reset" in str(m.text):
                 core.reset_plan()
+            elif typ == "STATUSTEXT" and str(m.text).startswith("warmup "):
+                core.warm_up(int(str(m.text).split()[1]) * 1e-6)  # the live warm-up solve
             elif typ == "DEBUG_FLOAT_ARRAY":
                 name = m.name if isinstance(m.name, str) else m.name.decode()
                 if name.rstrip("\x00") != STEP_NAME.decode():
@@ -209,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vehicle", type=int, default=None)
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default=None)
     p.add_argument("--speedup", type=float, default=None, help="the live run's clock speed-up")
-    p.add_argument("--tolerance", type=float, default=1e-3, help="max |du| [m/s^2]")
+    p.add_argument("--tolerance", type=float, default=0.02, help="max |du| [m/s^2]")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     tlog = Path(a.tlog)
