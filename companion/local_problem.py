@@ -110,6 +110,8 @@ import enum
 import heapq
 import logging
 import math
+import os
+import sys
 from dataclasses import dataclass, field
 
 import highspy
@@ -940,6 +942,30 @@ _HEURISTICS = (
 )
 
 
+_BANNER_SHOWN = False
+
+
+def _new_highs() -> highspy.Highs:
+    """A Highs object. highspy prints its licence banner on the C-level stdout when the first one
+    of a process is built, before any option can silence it; that would corrupt the JSON that
+    ``formation bench --json`` and ``formation sets --json`` print, so the first construction
+    runs with file descriptor 1 pointed at /dev/null."""
+    global _BANNER_SHOWN
+    if _BANNER_SHOWN:
+        return highspy.Highs()
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            h = highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+    _BANNER_SHOWN = True
+    return h
+
+
 class LocalProblem:
     """P_i(t) for one structure (N, n_neighbours, n_obstacles, n_axes) as one HiGHS model.
 
@@ -955,7 +981,7 @@ class LocalProblem:
         self.n_obstacles = int(n_obstacles)
         self.st = _Structure(params, self.n_neighbours, self.n_obstacles)
         _speed_boxes(params, False)  # Xi_v extents by LP once, here rather than in solve
-        self.h = highspy.Highs()
+        self.h = _new_highs()
         self._set_options()
         self._pass_model()
         self.n_builds = 1

@@ -22,7 +22,7 @@ from __future__ import annotations
 import enum
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -241,6 +241,66 @@ class VehicleScheme:
 
     # ------------------------------------------------------------------------------------- step
 
+    def local_input(
+        self,
+        t_s: float,
+        x: np.ndarray,
+        peers: Sequence[PeerInfo],
+        *,
+        holders: Sequence[int] = (),
+        waypoint_m: np.ndarray | None = None,
+    ) -> tuple[LocalInput, list[PeerInfo], list[PeerInfo]]:
+        """Step 1 and the data of step 2: the graph (12) and the instance of P_i(t).
+
+        Pure (no state is changed). ``holders`` are peers that hold still for a dead-lock
+        recovery: static boxes instead of neighbours; ``waypoint_m`` (n_axes,) re-aims P_i(t) at
+        a detour corner. Returns the instance, the neighbours and the stale peers.
+        """
+        n = self.n_axes
+        usable = [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
+        stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
+        held = [p for p in usable if p.id in holders]
+        usable = [p for p in usable if p.id not in holders]
+        positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
+        rhc = self.scenario.rhc
+        rows = select_neighbours(
+            0,
+            positions,
+            rhc.d_min_m,
+            rhc.max_neighbours,
+            self._obstacles,
+            rhc.line_of_sight,
+            ids=[self.id] + [p.id for p in usable],
+        )
+        nbrs = [usable[r - 1] for r in rows]
+        boxes = [self._holder_box(x, p) for p in held] + [self._stale_obstacle(p) for p in stale]
+        obstacles = self._obstacles
+        if boxes:
+            obstacles = np.concatenate([obstacles, np.stack(boxes)])
+        k = len(nbrs)
+        r_e = np.zeros((k, 2 * n))
+        for a, p in enumerate(nbrs):
+            if p.emergency and p.r_e_pos_m is not None:
+                r_e[a, :n] = p.r_e_pos_m[:n]
+            elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
+                r_e[a, :n] = p.x[:n]
+        inp = LocalInput(
+            x_self=x,
+            x_neighbours=np.array([p.x for p in nbrs]).reshape(k, 2 * n),
+            neighbour_emergency=np.array([bool(p.emergency) for p in nbrs], dtype=bool),
+            neighbour_r_e=r_e,
+            self_id=self.id,
+            neighbour_ids=tuple(p.id for p in nbrs),
+            slot_self_m=self._slots[self.id],
+            slot_neighbours_m=np.array([self._slots[p.id] for p in nbrs]).reshape(k, n),
+            reference_m=self._reference(t_s),
+            reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
+            obstacles=obstacles,
+        )
+        if waypoint_m is not None:
+            inp = self._detour(inp, waypoint_m, t_s, nbrs)
+        return inp, nbrs, stale
+
     def step(self, t_s: float, x: np.ndarray, peers: Sequence[PeerInfo]) -> StepResult:
         """One control period.
 
@@ -259,78 +319,38 @@ class VehicleScheme:
             return self._bad_state(t_s)
         self._last_good_x = x.copy()
 
-        # 1) graph (12) over the peers with a usable, fresh state
-        usable = [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
-        stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
         # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
         directive = None
-        holder_boxes: list[np.ndarray] = []
         if self.recovery is not None:
-            directive = self.recovery.update(t_s, x[:n], {p.id: p.x[:n] for p in usable})
+            fresh = {
+                p.id: p.x[:n]
+                for p in peers
+                if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))
+            }
+            directive = self.recovery.update(t_s, x[:n], fresh)
             if directive.kind is Directive.HOLD:
                 return self._hold(t_s, x, directive, ())
-            if directive.holders:
-                held = [p for p in usable if p.id in directive.holders]
-                usable = [p for p in usable if p.id not in directive.holders]
-                holder_boxes = [self._holder_box(x, p) for p in held]
-        positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
-        rhc = self.scenario.rhc
-        rows = select_neighbours(
-            0,
-            positions,
-            rhc.d_min_m,
-            rhc.max_neighbours,
-            self._obstacles,
-            rhc.line_of_sight,
-            ids=[self.id] + [p.id for p in usable],
+        inp, nbrs, stale = self.local_input(
+            t_s,
+            x,
+            peers,
+            holders=() if directive is None else directive.holders,
+            waypoint_m=None if directive is None else directive.waypoint_m,
         )
-        nbrs = [usable[r - 1] for r in rows]
-        nb_ids = tuple(p.id for p in nbrs)
+        nb_ids = inp.neighbour_ids
 
         # hybrid speed relaxation (V-A): only while in formation with an unchanged neighbour set
-        relax = False
         if (
-            rhc.hybrid_speed_relaxation
+            self.scenario.rhc.hybrid_speed_relaxation
             and nb_ids == self._prev_neighbours
             and self._in_formation(t_s, x, nbrs)
         ):
             if self._formation_since_s is None:
                 self._formation_since_s = t_s
-            relax = t_s - self._formation_since_s >= self.scenario.sim.formation_hold_s
+            if t_s - self._formation_since_s >= self.scenario.sim.formation_hold_s:
+                inp = replace(inp, relax_xi_v=True)
         else:
             self._formation_since_s = None
-
-        obstacles = self._obstacles
-        if holder_boxes:
-            obstacles = np.concatenate([obstacles, np.stack(holder_boxes)])
-        if stale:
-            obstacles = np.concatenate(
-                [obstacles, np.stack([self._stale_obstacle(p) for p in stale])]
-            )
-
-        k = len(nbrs)
-        r_e = np.zeros((k, 2 * n))
-        for a, p in enumerate(nbrs):
-            if p.emergency and p.r_e_pos_m is not None:
-                r_e[a, :n] = p.r_e_pos_m[:n]
-            elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
-                r_e[a, :n] = p.x[:n]
-        inp = LocalInput(
-            x_self=x,
-            x_neighbours=np.array([p.x for p in nbrs]).reshape(k, 2 * n),
-            neighbour_emergency=np.array([bool(p.emergency) for p in nbrs], dtype=bool),
-            neighbour_r_e=r_e,
-            self_id=self.id,
-            neighbour_ids=nb_ids,
-            slot_self_m=self._slots[self.id],
-            slot_neighbours_m=np.array([self._slots[p.id] for p in nbrs]).reshape(k, n),
-            reference_m=self._reference(t_s),
-            reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
-            obstacles=obstacles,
-            relax_xi_v=relax,
-        )
-        if directive is not None and directive.waypoint_m is not None:
-            inp = self._detour(inp, directive.waypoint_m, t_s, nbrs)
         warm = self._prev if nb_ids == self._prev_neighbours else None
 
         # 2)-4) solve; feasible -> nominal, anything else -> emergency
@@ -372,8 +392,6 @@ class VehicleScheme:
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
         """Aim P_i(t) at a waypoint: a static reference at ``wp`` with the own slot at 0 and the
         neighbours' slots such that their aims (and the formation-keeping offsets) are unchanged."""
-        from dataclasses import replace
-
         n = self.n_axes
         goals = self._reference(t_s)[0][None, :] + inp.slot_neighbours_m
         return replace(

@@ -83,7 +83,8 @@ def check_plan_dynamics(res, x0) -> None:
         x = A @ x + B @ u
         assert np.allclose(res.states_self[k + 1], x, atol=1e-5)
     assert np.all(np.abs(res.inputs_self) <= PARAMS.a_nominal_m_s2 + 1e-6)  # (2)
-    assert np.all(np.abs(res.states_self[:, 2:]) <= 1.3 + 1e-6)  # Xi_v (16c)
+    # Xi_v (16c): H v <= h at every step
+    assert np.all(res.states_self[:, 2:] @ PARAMS.xi_v_H.T <= PARAMS.xi_v_h + 1e-6)
 
 
 # ----------------------------------------------------------------------------------- scenarios

@@ -92,8 +92,8 @@ def _sections(quick: bool):
 
 # headline keys promised by issue 3 (and read by CI-free scripts): section, key in section
 HEADLINE = {
-    "milp_p95_ms": ("milp", "reused_p95_ms"),
-    "milp_vs_cvxpy_ratio": ("milp", "cvxpy_over_reused_p50"),
+    "milp_p95_ms": ("milp", "milp_p95_ms"),
+    "milp_vs_cvxpy_ratio": ("milp", "milp_vs_cvxpy_ratio"),
     "sim_realtime_factor": ("sim", "realtime_factor"),
     "deadline_miss_rate": ("sim", "deadline_miss_rate"),
     "scale_growth_6_to_50": ("scale", "per_vehicle_growth"),
