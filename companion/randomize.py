@@ -33,6 +33,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from companion.config import Scenario, parse_scenario
+from companion.preflight import (  # noqa: F401 (re-exported: the geometry rules)
+    _inf_dists,
+    slot_separation_violations,
+    start_separation_violations,
+)
 
 log = logging.getLogger(__name__)
 
@@ -164,43 +169,6 @@ class RandomizeOptions:
 
 
 # ------------------------------------------------------------------------------ geometry rules
-
-
-def _inf_dists(p: np.ndarray) -> np.ndarray:
-    """Pairwise infinity-norm distances of points (N, k) -> (N, N), inf on the diagonal."""
-    d = np.max(np.abs(p[:, None, :] - p[None, :, :]), axis=2)
-    np.fill_diagonal(d, np.inf)
-    return d
-
-
-def start_separation_violations(
-    scenario: Scenario, min_distance_m: float
-) -> list[tuple[int, int, float]]:
-    """Pairs of vehicle ids whose starts are closer than ``min_distance_m`` (infinity norm over
-    the scenario's axes), with their distance."""
-    n = scenario.model.dimensions
-    p = np.array([v.position_m[:n] for v in scenario.vehicles])
-    d = _inf_dists(p)
-    out = []
-    for a in range(len(p)):
-        for b in range(a + 1, len(p)):
-            if d[a, b] < min_distance_m:
-                out.append((scenario.vehicles[a].id, scenario.vehicles[b].id, float(d[a, b])))
-    return out
-
-
-def slot_separation_violations(
-    scenario: Scenario, min_distance_m: float
-) -> list[tuple[int, int, float]]:
-    """Pairs of slot indices closer than ``min_distance_m`` (infinity norm)."""
-    n = scenario.model.dimensions
-    d = _inf_dists(np.asarray(scenario.formation.slots_m)[:, :n])
-    return [
-        (a, b, float(d[a, b]))
-        for a in range(len(d))
-        for b in range(a + 1, len(d))
-        if d[a, b] < min_distance_m
-    ]
 
 
 def zone_design(base: Scenario) -> tuple[float, float]:

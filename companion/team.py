@@ -20,6 +20,7 @@ import numpy as np
 
 from companion.config import Scenario
 from companion.model import double_integrator, double_integrator_with_lag
+from companion.preflight import preflight
 from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
 from companion.sets import SetsDesign, design_sets
 
@@ -68,6 +69,7 @@ def run_team(
     substeps: int = 10,
     progress: Callable[[int, int], None] | None = None,
     initial_states: np.ndarray | None = None,
+    check: bool = True,
 ) -> TeamRun:
     """Fly ``scenario`` in-process.
 
@@ -85,9 +87,18 @@ def run_team(
     progress : callable(step, total), optional
     initial_states : ndarray, shape (Nv, 2 n_axes), optional
         Override the configured initial states (team frame).
+    check : bool
+        Refuse a scenario that cannot start safely (:func:`companion.preflight.preflight`).
+
+    Raises
+    ------
+    UnsafeScenarioError
+        From the pre-flight check.
     """
     s = scenario
     design = design if design is not None else design_sets(s)
+    if check:
+        preflight(s, design)
     n = s.model.dimensions
     nv = s.n_vehicles
     ts = s.model.period_s

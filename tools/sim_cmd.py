@@ -151,15 +151,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"formation sim: {e}", file=sys.stderr)
         return 2
     out = Path(args.out)
-    summary, _, files = simulate_to_dir(
-        scenario,
-        out,
-        seed=args.seed,
-        duration_s=args.duration,
-        progress=not args.quiet,
-        plots=not args.no_plots,
-        animation=not args.no_animation,
-    )
+    from companion.preflight import UnsafeScenarioError
+
+    try:
+        summary, _, files = simulate_to_dir(
+            scenario,
+            out,
+            seed=args.seed,
+            duration_s=args.duration,
+            progress=not args.quiet,
+            plots=not args.no_plots,
+            animation=not args.no_animation,
+        )
+    except UnsafeScenarioError as e:
+        print(f"formation sim: {e}", file=sys.stderr)
+        return 2
     print_summary(summary, out)
     for f in files:
         print(f"report         {f}")
