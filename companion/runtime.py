@@ -1109,8 +1109,9 @@ class CompanionRuntime:
     def _stop_vehicle(self) -> None:
         """Brake (velocity zero; ArduPilot would keep the last accel 3 s), then the stack's
         hold mode. Only while we are the one in control."""
+        was = self.phase
         self._set_phase(Phase.STOPPING, self.stats.exit_reason)
-        if self.phase is Phase.LINK_LOST or not self._control_confirmed:
+        if was is Phase.LINK_LOST or not self._control_confirmed:
             return
         end = self.clock.now() + self.o.stop_s
         r_end = time.monotonic() + 3.0
