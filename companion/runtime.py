@@ -459,13 +459,14 @@ class StepCore:
         return out
 
     def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
-        """Scheme step ``k`` (scheme time k Ts), for the scheduled team time ``t_ref_s``.
+        """Scheme step ``k`` (scheme time k Ts, the formation reference r(k Ts)), computed for
+        the team time ``t_ref_s`` at which it runs (the scheduled time plus the loop's
+        lateness).
 
-        Everything is brought to ``t_ref_s``, as ``formation sim`` has it at step k: the own
-        state is predicted from its receive time with the model (1) and the last commanded
-        acceleration (|dt| is a few ms: the stream period plus the loop's lateness), the peers
-        are dead-reckoned to it. Only ``t_ref_s`` and the receive stamps enter, so a re-run
-        from the tlog reproduces the step.
+        Everything is brought to ``t_ref_s``: the own state is predicted from its receive time
+        with the model (1) and the last commanded acceleration (|dt| is a few ms: the stream
+        period plus the loop's lateness), the peers are dead-reckoned to it. Only ``t_ref_s``
+        and the receive stamps enter, so a re-run from the tlog reproduces the step.
 
         Returns
         -------
@@ -1077,7 +1078,9 @@ class CompanionRuntime:
                 k = int(math.floor((now - self.t0) / ts + 1e-9))
                 sched = self.t0 + k * ts
                 late = now - sched
-            now_us = int(round(sched * 1e6))
+            # the step is computed for the moment it runs: a late step (load) must not plan
+            # from a state that is already history (the previous command kept acting)
+            now_us = int(round(quantize_time(now) * 1e6))
             res, x, age = self.core.step(k, now_us * 1e-6)
             self._last_result = res
             accel = self.core.accel_ned(res)
