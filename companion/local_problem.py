@@ -16,7 +16,8 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
 * Nominal boxes (2): column bounds ``|u_k| <= a_nom`` (k = 0..N-1), ``|v_k| <= v_nom``
   (k = 1..N). With ``relax_xi_v`` (Section V-A) the speed box becomes the emergency box (3)
   ``|v_k| <= v_er`` and the Xi_v rows are switched off; the input box stays nominal.
-* Xi_v (16c) for i and (16d) for nominal neighbours: rows ``H v_k <= h``, k = 0..N (k = 0 is a
+* Xi_v (16c) for i and (16d) for nominal neighbours: rows ``H v_k <= h``, k = 0..N, tightened to
+  ``(1 - xi_v_plan_margin) h`` for the planned k >= 1 (a margin against lag and delay; k = 0 is a
   check of the measured speed, as the paper writes ``k >= 0``).
 * A neighbour in emergency (logic state 1, the ELSE branch of (16)) is predicted by the emergency
   controller ``u = -K (x - r_e)`` (4): its states and inputs are rolled out with ``A - B K`` and
@@ -166,6 +167,11 @@ class LocalProblemParams:
         Emergency boxes (3); ``v_emergency`` is the speed box of the relaxation (V-A).
     xi_v_H, xi_v_h : ndarray, shapes (r, n_axes), (r,)
         Xi_v = {v : H v <= h}, rows (16c)(16d).
+    xi_v_plan_margin : float
+        Planned speeds (k >= 1) satisfy ``H v <= (1 - margin) h``; the measured speed (k = 0)
+        only ``H v <= h``. A plan that rides the exact boundary is overshot by any lag, delay or
+        rounding of the real vehicle, and the next P_i(t) is then infeasible at k = 0 (seen in
+        launch: 16-35 emergencies of the paper scenario, 0 in sim). Still safe: (16c) holds.
     zone_half_width_m : float
         Protection zone half-width hw; pairs need ``|p_i - p_j|_inf >= 2 hw`` (16a)(16b).
     obstacle_margin_m : float
@@ -224,6 +230,7 @@ class LocalProblemParams:
     branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
+    xi_v_plan_margin: float = 0.03  # planned speeds (k >= 1) inside (1 - margin) Xi_v
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
@@ -236,6 +243,8 @@ class LocalProblemParams:
             raise ValueError("xi_v_H and xi_v_h disagree in row count")
         if self.horizon < 1:
             raise ValueError("horizon must be >= 1")
+        if not 0.0 <= self.xi_v_plan_margin < 1.0:
+            raise ValueError("xi_v_plan_margin must be in [0, 1)")
         for arr in (H, h, K):
             if not np.all(np.isfinite(arr)):
                 raise ValueError("non-finite Xi_v or K")
@@ -730,7 +739,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     row_ub[st.R_dyn] = 0.0
     # Xi_v (16c)(16d) for nominal vehicles, unless relaxed (V-A)
     if not relax:
-        row_ub[st.R_xi[nom]] = p.xi_v_h
+        ub_xi = np.tile(p.xi_v_h, (st.N + 1, 1))
+        ub_xi[1:] *= 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
+        row_ub[st.R_xi[nom]] = ub_xi
     # 1-norm targets
     t = np.zeros(len(st.abs_kind))
     slots = np.vstack([d["slot_self"][None], d["slot_nb"]])

@@ -63,7 +63,9 @@ def solve_reference(
         cons += [cp.abs(u) <= p.a_nominal_m_s2]  # (2)
         cons += [cp.abs(x[1:, n:]) <= vbox]  # (2) / (3) when relaxed
         if not inp.relax_xi_v:
-            cons += [x[:, n:] @ p.xi_v_H.T <= p.xi_v_h[None, :]]  # (16c)(16d), k = 0..N
+            # (16c)(16d): the measured k = 0 against Xi_v, the planned k >= 1 with the margin
+            cons += [x[:1, n:] @ p.xi_v_H.T <= p.xi_v_h[None, :]]
+            cons += [x[1:, n:] @ p.xi_v_H.T <= (1 - p.xi_v_plan_margin) * p.xi_v_h[None, :]]
 
     # crude bound on every position over the horizon -> one constant big-M per family
     span = (

@@ -352,12 +352,9 @@ class StepCore:
         Own state older than this -> BAD_STATE step (NaN state to the scheme, which keeps or
         starts its emergency stop).
     xi_v_tolerance : float
-        P_i(t) checks the measured velocity against Xi_v at k = 0 (16c)(16d), and its plans
-        ride the Xi_v boundary; a real plant (lag, the solve and transport delay before u_0
-        takes effect, cm/s rounding of UTM_GLOBAL_POSITION) overshoots it by a few mm/s, which
-        would make P_i(t) infeasible every few steps. A measured velocity (own or a nominal
-        peer's) at most this fraction outside Xi_v is scaled back onto its boundary (counted
-        in ``velocity_projections``); farther out it is passed unchanged. 0 disables.
+        Passed to the scheme (:class:`VehicleScheme`): measured velocities at most this
+        fraction outside Xi_v are scaled back onto it, so that sim, launch and replay treat
+        them alike.
     """
 
     def __init__(
@@ -378,24 +375,29 @@ class StepCore:
         self.origin = team_origin_of(scenario)
         self.adapter = adapter
         self.design = design if design is not None else design_sets(scenario)
-        self.scheme = VehicleScheme(scenario, index, design=self.design)
+        self.xi_v_tolerance = xi_v_tolerance
+        self.scheme = VehicleScheme(
+            scenario, index, design=self.design, xi_v_tolerance=xi_v_tolerance
+        )
+        self._projections_before = 0  # counted by schemes replaced in reset_plan
         self.peers = PeerTable(scenario.rhc.peer_timeout_s, self.id, self.origin)
         self.max_state_age_s = max_state_age_s
         self.z_hold_ned_m = float(self.vehicle.position_m[2])
         self.bad_state_steps = 0
         self.consecutive_bad = 0
-        self.xi_v_tolerance = xi_v_tolerance
-        self.velocity_projections = 0
-        self._H = np.asarray(self.design.xi_v.H, dtype=float).reshape(-1, self.n)
-        self._h = np.asarray(self.design.xi_v.h, dtype=float).reshape(-1)
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
         self._u_prev = np.zeros(self.n)
 
     def reset_plan(self) -> None:
         """Forget the previous plan (warm start) and the emergency latch: after a link loss
         nothing computed before it is reused."""
+        self._projections_before += self.scheme.velocity_projections
         self.scheme = VehicleScheme(
-            self.scenario, self.index, design=self.design, cache=self.scheme.cache
+            self.scenario,
+            self.index,
+            design=self.design,
+            cache=self.scheme.cache,
+            xi_v_tolerance=self.xi_v_tolerance,
         )
         self._u_prev = np.zeros(self.n)
 
@@ -431,21 +433,16 @@ class StepCore:
             return None
         return st.pos_ned_m, st.vel_ned_m_s, self.adapter.state_age_s()
 
-    def project_velocity(self, v: np.ndarray) -> np.ndarray:
-        """``v`` (n,) scaled onto Xi_v when it is outside by at most ``xi_v_tolerance``."""
-        if self.xi_v_tolerance <= 0 or self._h.size == 0 or not np.all(np.isfinite(v)):
-            return v
-        ratio = float(np.max((self._H @ v) / self._h))
-        if 1.0 < ratio <= 1.0 + self.xi_v_tolerance:
-            self.velocity_projections += 1
-            return v / ratio * (1.0 - 1e-9)
-        return v
+    @property
+    def velocity_projections(self) -> int:
+        """Measured velocities the scheme scaled back onto Xi_v, over this companion's life."""
+        return self._projections_before + self.scheme.velocity_projections
 
     def peer_infos(self, now_s: float) -> list[PeerInfo]:
         n = self.n
         out = []
         for p in self.peers.snapshot(now_s):
-            vel = p.vel_ned_m_s[:n] if p.emergency else self.project_velocity(p.vel_ned_m_s[:n])
+            vel = p.vel_ned_m_s[:n]
             out.append(
                 PeerInfo(
                     id=p.sysid,
@@ -486,7 +483,7 @@ class StepCore:
             u = self._u_prev
             p = st.pos_ned_m[:n] + st.vel_ned_m_s[:n] * dt + 0.5 * u * dt * dt
             v = st.vel_ned_m_s[:n] + u * dt
-            x = np.concatenate([p, self.project_velocity(v)])
+            x = np.concatenate([p, v])
             self.consecutive_bad = 0
         res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
         if np.all(np.isfinite(res.u)):

@@ -132,6 +132,13 @@ class VehicleScheme:
         Off-line design (Xi, Xi_v, K, zone); computed (and cached) when omitted.
     cache : LocalProblemCache, optional
         Shared model cache; each vehicle gets its own by default.
+    xi_v_tolerance : float
+        P_i(t) checks measured velocities against Xi_v at k = 0 (16c)(16d). A real plant (lag,
+        the delay before u_0 takes effect, cm/s rounding of UTM_GLOBAL_POSITION) can overshoot
+        a plan by a few mm/s even though plans keep a margin inside Xi_v. A measured velocity,
+        own or of a nominal peer, at most this fraction outside Xi_v is scaled back onto its
+        boundary (counted in ``velocity_projections``); farther out it is used as it is, and
+        P_i(t) is infeasible: the emergency stop. 0 disables.
     """
 
     def __init__(
@@ -140,6 +147,7 @@ class VehicleScheme:
         index: int,
         design: SetsDesign | None = None,
         cache: LocalProblemCache | None = None,
+        xi_v_tolerance: float = 0.02,
     ) -> None:
         self.scenario = scenario
         self.index = index
@@ -162,6 +170,8 @@ class VehicleScheme:
             [[ob.min_m[: self.n_axes], ob.max_m[: self.n_axes]] for ob in scenario.obstacles]
         ).reshape(-1, 2, self.n_axes)
         self.counters = {r: 0 for r in StepReason}
+        self.xi_v_tolerance = float(xi_v_tolerance)
+        self.velocity_projections = 0
         self.recovery: DeadlockRecovery | None = None
         if scenario.rhc.deadlock_recovery:
             tol = scenario.sim.formation_tolerance_m
@@ -220,6 +230,17 @@ class VehicleScheme:
         need = min(2.0 * self.params.zone_half_width_m, now - drift - 1e-3)
         half = max(need - self.params.obstacle_margin_m + drift, 1e-3)
         return np.stack([c - half, c + half])
+
+    def project_velocity(self, v: np.ndarray) -> np.ndarray:
+        """``v`` (n_axes,) scaled onto Xi_v when outside it by at most ``xi_v_tolerance``."""
+        H, h = self.design.xi_v.H, self.design.xi_v.h
+        if self.xi_v_tolerance <= 0 or h.size == 0 or not np.all(np.isfinite(v)):
+            return v
+        ratio = float(np.max((H @ v) / h))
+        if 1.0 < ratio <= 1.0 + self.xi_v_tolerance:
+            self.velocity_projections += 1
+            return v / ratio * (1.0 - 1e-9)
+        return v
 
     def _emergency_u(self, x: np.ndarray) -> np.ndarray:
         r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
@@ -317,7 +338,14 @@ class VehicleScheme:
         x = np.asarray(x, dtype=float)
         if x.shape != (2 * n,) or not np.all(np.isfinite(x)):
             return self._bad_state(t_s)
+        x = np.concatenate([x[:n], self.project_velocity(x[n:])])
         self._last_good_x = x.copy()
+        peers = [
+            p
+            if p.emergency or not np.all(np.isfinite(p.x))
+            else replace(p, x=np.concatenate([p.x[:n], self.project_velocity(p.x[n:])]))
+            for p in peers
+        ]
 
         # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
         directive = None

@@ -119,18 +119,18 @@ def test_xi_v_tolerance_projects_only_slight_overshoots(tmp_path, scenario):
         pass
     link = open_connection(str(tmp_path / "e.tlog"), source_system=1)
     core = StepCore(scenario, 0, _adapter(scenario, link), xi_v_tolerance=0.02)
-    H, h = core._H, core._h
+    H, h = core.design.xi_v.H, core.design.xi_v.h
     bound = float(np.min(h / np.abs(H[:, 0]).clip(1e-12)))  # north-axis Xi_v bound
     inside = np.array([0.99 * bound, 0.0])
-    assert np.array_equal(core.project_velocity(inside), inside)
+    assert np.array_equal(core.scheme.project_velocity(inside), inside)
     slightly = np.array([1.01 * bound, 0.0])
-    p = core.project_velocity(slightly)
+    p = core.scheme.project_velocity(slightly)
     assert np.all(H @ p <= h + 1e-12) and p[0] == pytest.approx(bound, rel=1e-6)
     far = np.array([1.05 * bound, 0.0])
-    assert np.array_equal(core.project_velocity(far), far)
+    assert np.array_equal(core.scheme.project_velocity(far), far)
     assert core.velocity_projections == 1
     off = StepCore(scenario, 0, _adapter(scenario, link), xi_v_tolerance=0.0)
-    assert np.array_equal(off.project_velocity(slightly), slightly)
+    assert np.array_equal(off.scheme.project_velocity(slightly), slightly)
     link.close()
 
 

@@ -166,3 +166,17 @@ def test_head_on_dead_locks_without_recovery_and_completes_with_it():
     summ = summarize(freed)
     assert summ["time_to_formation_s"] is not None and summ["deadlock_recoveries"] >= 1
     assert min_pair_distance(freed) > freed.scenario.protection.collision_distance_m
+
+
+def test_measured_speed_just_outside_xi_v_is_projected_far_outside_is_emergency():
+    s = build([[0.0, 0.0], [20.0, 0.0]], [[0.0, 0.0], [20.0, 0.0]], duration_s=1.0)
+    sch = VehicleScheme(s, 0)
+    bound = float(sch.design.xi_v.box_bound_m_s[0])
+    r1 = sch.step(0.0, np.array([0.0, 0.0, 1.01 * bound, 0.0]), [])
+    assert r1.reason is StepReason.FEASIBLE and sch.velocity_projections == 1
+    # the plan keeps the planning margin inside Xi_v from k = 1 on
+    H, h = sch.design.xi_v.H, sch.design.xi_v.h
+    margin = sch.params.xi_v_plan_margin
+    assert np.all(r1.plan.states_self[1:, 2:] @ H.T <= (1 - margin) * h + 1e-7)
+    r2 = VehicleScheme(s, 0).step(0.0, np.array([0.0, 0.0, 1.05 * bound, 0.0]), [])
+    assert r2.reason is StepReason.INFEASIBLE and r2.mode is Mode.EMERGENCY
