@@ -104,6 +104,7 @@ def _row(run: TeamRun, wall_s: float, per_period_ms: np.ndarray | None = None) -
         "emergency_events": sm["emergency_events"],
         "deadlock_recoveries": sm["deadlock_recoveries"],
         "collisions": sm["collisions"],
+        "obstacle_intrusions": sm["obstacle_intrusions"],
         "min_separation_m": sm["min_separation_m"],
         "solve_ms": sm["solve_time_ms"],
         "wall_s": wall_s,
@@ -209,6 +210,7 @@ def _variant_row(agg: dict, wall_s: float) -> dict:
         "completion_rate": agg["completion_rate"],
         "mean_time_to_formation_s": agg.get("_mean_ttf"),
         "collisions": agg["collisions_total"],
+        "obstacle_intrusions": agg["obstacle_intrusions_total"],
         "min_separation_m": agg["min_separation_m"]["min"],
         "min_separation_p5_m": agg["min_separation_m"]["p5"],
         "deadlock_recoveries": agg["deadlock_recoveries_total"],
@@ -327,8 +329,8 @@ def techniques_markdown(res: dict) -> str:
     """The table of :func:`bench_techniques` as Markdown."""
     head = (
         "| variant | seed | em. events / veh-min | runs with em. | completed | mean TTF [s] "
-        "| collisions | min sep [m] | p5 sep [m] | recoveries | solve p95 [ms] | wall [s] |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "| collisions | min sep [m] | p5 sep [m] | recoveries | solve p95 [ms] | deadline misses "
+        "| wall [s] |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     rows = [(k, res["seed"], v) for k, v in res["variants"].items()]
     rows += [("baseline", int(sd), v) for sd, v in res["baseline_other_seeds"].items()]
@@ -341,7 +343,8 @@ def techniques_markdown(res: dict) -> str:
             f" | {_f(r['mean_time_to_formation_s'], '.1f')} | {r['collisions']} "
             f"| {_f(r['min_separation_m'])} | {_f(r['min_separation_p5_m'])} "
             f"| {r['deadlock_recoveries']} | {_f(r['solve_p95_ms'], '.1f')} "
-            f"| {_f(r['wall_s'], '.0f')} |\n"
+            f"| {_f(None if r['deadline_miss_rate'] is None else 100 * r['deadline_miss_rate'])}"
+            f" % | {_f(r['wall_s'], '.0f')} |\n"
         )
     return head + body
 
