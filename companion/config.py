@@ -128,6 +128,7 @@ class RhcConfig:
     deadlock_window_s: float = 4.0  # no progress for this long = stuck
     deadlock_progress_m: float = 0.3  # ... "progress" = slot error reduced by at least this
     deadlock_turn_timeout_s: float = 20.0  # longest turn of one vehicle in a recovery
+    xi_v_plan_margin: float = 0.0  # planned speeds inside (1 - margin) Xi_v (local_problem.py)
 
 
 @dataclass(frozen=True)
@@ -408,6 +409,7 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         deadlock_window_s=r.number("deadlock_window_s", 4.0, positive=True),
         deadlock_progress_m=r.number("deadlock_progress", 0.3 / L, positive=True) * L,
         deadlock_turn_timeout_s=r.number("deadlock_turn_timeout_s", 20.0, positive=True),
+        xi_v_plan_margin=r.number("xi_v_plan_margin", 0.0, nonneg=True, at_most=0.5),
     )
     r.finish()
 

@@ -170,8 +170,10 @@ class LocalProblemParams:
     xi_v_plan_margin : float
         Planned speeds (k >= 1) satisfy ``H v <= (1 - margin) h``; the measured speed (k = 0)
         only ``H v <= h``. A plan that rides the exact boundary is overshot by any lag, delay or
-        rounding of the real vehicle, and the next P_i(t) is then infeasible at k = 0 (seen in
-        launch: 16-35 emergencies of the paper scenario, 0 in sim). Still safe: (16c) holds.
+        rounding of the real vehicle, and the next P_i(t) is then infeasible at k = 0. Off by
+        default (config ``rhc.xi_v_plan_margin``): measured in sim, 3 % changed the paper
+        scenario from 0 emergencies to 4 plus a dead-lock recovery, 1 % broke the head-on swap;
+        the scheme's 2 % projection of measured speeds covers the small overshoots instead.
     zone_half_width_m : float
         Protection zone half-width hw; pairs need ``|p_i - p_j|_inf >= 2 hw`` (16a)(16b).
     obstacle_margin_m : float
@@ -230,7 +232,7 @@ class LocalProblemParams:
     branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
-    xi_v_plan_margin: float = 0.03  # planned speeds (k >= 1) inside (1 - margin) Xi_v
+    xi_v_plan_margin: float = 0.0  # planned speeds (k >= 1) inside (1 - margin) Xi_v
 
     def __post_init__(self) -> None:
         n = self.model.n_axes

@@ -117,6 +117,7 @@ def local_params(scenario: Scenario, design: SetsDesign) -> LocalProblemParams:
         right_of_way=rhc.right_of_way,
         time_limit_s=rhc.time_limit_s,
         mip_rel_gap=rhc.mip_rel_gap,
+        xi_v_plan_margin=rhc.xi_v_plan_margin,
     )
 
 
