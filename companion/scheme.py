@@ -341,12 +341,17 @@ class VehicleScheme:
             return self._bad_state(t_s)
         x = np.concatenate([x[:n], self.project_velocity(x[n:])])
         self._last_good_x = x.copy()
-        peers = [
-            p
-            if p.emergency or not np.all(np.isfinite(p.x))
-            else replace(p, x=np.concatenate([p.x[:n], self.project_velocity(p.x[n:])]))
-            for p in peers
-        ]
+        if peers and self.xi_v_tolerance > 0:
+            # only peers that can be neighbours (within d_min) enter (16d): project just those
+            X = np.array([p.x for p in peers], dtype=float).reshape(len(peers), -1)
+            with np.errstate(invalid="ignore"):
+                near = np.linalg.norm(X[:, :n] - x[:n], axis=1) <= self.scenario.rhc.d_min_m
+            peers = [
+                replace(p, x=np.concatenate([p.x[:n], self.project_velocity(p.x[n:])]))
+                if near[j] and not p.emergency
+                else p
+                for j, p in enumerate(peers)
+            ]
 
         # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
         directive = None

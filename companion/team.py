@@ -162,12 +162,18 @@ def run_team(
         t_src = max(0, step - s.sim.peer_delay_steps) * ts
 
         step_results = []
+        # radio range of the sim: 2 d_min, every neighbour candidate and its own neighbours (the
+        # one hop a dead-lock cluster needs); farther vehicles cannot enter P_i(t) and are not
+        # heard, which keeps a vehicle's cost per step bounded as the team grows
+        P = x[:, :n]
+        hear = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) <= 2.0 * s.rhc.d_min_m
         for i in range(nv):
-            for j in range(nv):
+            near = np.flatnonzero(hear[i])
+            for j in near:
                 if j != i and (s.sim.peer_loss == 0 or rng.random() >= s.sim.peer_loss):
                     last_rx[i][j] = (t_src, src[j][0], src[j][1], src[j][2])
             peers = []
-            for j in range(nv):
+            for j in near:
                 if j == i or last_rx[i][j] is None:
                     continue
                 t_rx, xj, em, rej = last_rx[i][j]

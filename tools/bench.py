@@ -98,7 +98,7 @@ HEADLINE = {
     "deadline_miss_rate": ("sim", "deadline_miss_rate"),
     "scale_growth_6_to_50": ("scale", "per_vehicle_growth"),
     "sets_cold_s": ("sets", "cold_s"),
-    "sets_cached_ms": ("sets", "cached_ms"),
+    "sets_cached_s": ("sets", "cached_s"),
 }
 
 
