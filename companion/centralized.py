@@ -46,7 +46,7 @@ from companion.local_problem import (
 )
 from companion.scheme import Mode, StepReason, local_params
 from companion.sets import SetsDesign, design_sets
-from companion.team import TeamRun, _plant_models
+from companion.team import TeamRun, plant_model, step_plant
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +227,7 @@ def run_centralized(
     ts = s.model.period_s
     T = int(round((duration_s if duration_s is not None else s.sim.duration_s) / ts))
     rng = np.random.default_rng(s.sim.seed if seed is None else seed)
-    plant = _plant_models(s, substeps)
+    plant = plant_model(s, substeps)
     ns = plant.n_states
     a_lim = s.limits.a_emergency_m_s2
     ctrl = design.controller
@@ -305,16 +305,11 @@ def run_centralized(
         reasons.append([reason.value] * nv)
         nbr_log.append(list(others))
 
-        gust = rng.normal(0, s.sim.wind_gust_m_s2, (nv, n)) if s.sim.wind_gust_m_s2 > 0 else None
-        u_apply = np.clip(u, -a_lim, a_lim)
+        x, sub_states = step_plant(plant, x, u, a_lim, s.sim.wind_gust_m_s2, rng, substeps)
         for sub in range(substeps):
-            if gust is not None:
-                x[:, n : 2 * n] += gust * plant.period_s
-                x[:, :n] += 0.5 * gust * plant.period_s**2
-            x = x @ plant.A.T + u_apply @ plant.B.T
             idx = step * substeps + sub + 1
             fine_t[idx] = t + (sub + 1) * plant.period_s
-            fine[idx] = full3(x[:, :n])
+            fine[idx] = full3(sub_states[sub, :, :n])
 
     return TeamRun(
         scenario=s,

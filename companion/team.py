@@ -24,7 +24,15 @@ from companion.preflight import preflight
 from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
 from companion.sets import SetsDesign, design_sets
 
-__all__ = ["TeamRun", "run_team", "separation_stats", "time_to_formation", "summarize"]
+__all__ = [
+    "TeamRun",
+    "run_team",
+    "step_plant",
+    "plant_model",
+    "separation_stats",
+    "time_to_formation",
+    "summarize",
+]
 
 
 @dataclass
@@ -52,12 +60,45 @@ class TeamRun:
         return [v.id for v in self.scenario.vehicles]
 
 
-def _plant_models(s: Scenario, substeps: int):
+def plant_model(s: Scenario, substeps: int):
     dt = s.model.period_s / substeps
     n = s.model.dimensions
     if s.model.inner_loop_tau_s > 0:
         return double_integrator_with_lag(dt, s.model.inner_loop_tau_s, n)
     return double_integrator(dt, n)
+
+
+def step_plant(
+    plant,
+    x: np.ndarray,
+    u: np.ndarray,
+    a_limit_m_s2: float,
+    gust_std_m_s2: float,
+    rng: np.random.Generator,
+    substeps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One control period of every vehicle's plant.
+
+    The commanded acceleration ``u`` (Nv, n_axes) is saturated at the physical (emergency)
+    limit and held over ``substeps`` steps of ``plant``; a seeded wind gust, drawn once per
+    period, is a disturbance acceleration that bypasses the inner-loop lag.
+
+    Returns the new states (Nv, n_states) and the states after every sub-step
+    (substeps, Nv, n_states).
+    """
+    n = plant.n_axes
+    nv = x.shape[0]
+    gust = rng.normal(0, gust_std_m_s2, (nv, n)) if gust_std_m_s2 > 0 else None
+    u_apply = np.clip(u, -a_limit_m_s2, a_limit_m_s2)
+    out = np.empty((substeps,) + x.shape)
+    dt = plant.period_s
+    for sub in range(substeps):
+        if gust is not None:
+            x[:, n : 2 * n] += gust * dt
+            x[:, :n] += 0.5 * gust * dt**2
+        x = x @ plant.A.T + u_apply @ plant.B.T
+        out[sub] = x
+    return x, out
 
 
 def run_team(
@@ -104,7 +145,7 @@ def run_team(
     ts = s.model.period_s
     T = int(round((duration_s if duration_s is not None else s.sim.duration_s) / ts))
     rng = np.random.default_rng(s.sim.seed if seed is None else seed)
-    plant = _plant_models(s, substeps)
+    plant = plant_model(s, substeps)
     ns = plant.n_states
 
     x = np.zeros((nv, ns))
@@ -218,18 +259,14 @@ def run_team(
         prev_results = step_results
 
         # plant: the commanded acceleration, saturated at the physical (emergency) limit
-        gust = rng.normal(0, s.sim.wind_gust_m_s2, (nv, n)) if s.sim.wind_gust_m_s2 > 0 else 0.0
-        u_apply = np.clip(u_arr[step], -a_lim, a_lim)
+        x, sub_states = step_plant(
+            plant, x, u_arr[step], a_lim, s.sim.wind_gust_m_s2, rng, substeps
+        )
         for sub in range(substeps):
-            if isinstance(gust, np.ndarray):
-                # a gust is a disturbance acceleration: it bypasses the inner-loop lag
-                x[:, n : 2 * n] += gust * plant.period_s
-                x[:, :n] += 0.5 * gust * plant.period_s**2
-            x = x @ plant.A.T + u_apply @ plant.B.T
             idx = step * substeps + sub + 1
             fine_t[idx] = t + (sub + 1) * plant.period_s
             for k in range(nv):
-                fine[idx, k] = full3(x[k, :n], k)
+                fine[idx, k] = full3(sub_states[sub, k, :n], k)
         if progress is not None:
             progress(step + 1, T)
 
