@@ -442,11 +442,10 @@ class StepCore:
         n = self.n
         out = []
         for p in self.peers.snapshot(now_s):
-            vel = p.vel_ned_m_s[:n]
             out.append(
                 PeerInfo(
                     id=p.sysid,
-                    x=np.concatenate([p.pos_ned_m[:n], vel]),
+                    x=np.concatenate([p.pos_ned_m[:n], p.vel_ned_m_s[:n]]),
                     emergency=p.emergency,
                     r_e_pos_m=None if p.r_e_pos_ned_m is None else p.r_e_pos_ned_m[:n],
                     stale=p.stale,

@@ -263,6 +263,10 @@ class VehicleScheme:
 
     # ------------------------------------------------------------------------------------- step
 
+    def _fresh(self, peers: Sequence[PeerInfo]) -> list[PeerInfo]:
+        """The other vehicles with a usable, fresh state (neighbour candidates)."""
+        return [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
+
     def local_input(
         self,
         t_s: float,
@@ -279,7 +283,7 @@ class VehicleScheme:
         a detour corner. Returns the instance, the neighbours and the stale peers.
         """
         n = self.n_axes
-        usable = [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
+        usable = self._fresh(peers)
         stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
         held = [p for p in usable if p.id in holders]
         usable = [p for p in usable if p.id not in holders]
@@ -356,11 +360,7 @@ class VehicleScheme:
         # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
         directive = None
         if self.recovery is not None:
-            fresh = {
-                p.id: p.x[:n]
-                for p in peers
-                if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))
-            }
+            fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
             directive = self.recovery.update(t_s, x[:n], fresh)
             if directive.kind is Directive.HOLD:
                 return self._hold(t_s, x, directive, ())
