@@ -259,6 +259,18 @@ class RuntimeOptions:
         Other SET_MESSAGE_INTERVAL requests at start-up (message name -> Hz).
     stop_s : float
         Velocity-zero setpoints streamed for this long when stopping [clock s].
+    lead_s : float or None
+        How long before its state time s_k = t0 + k Ts step k starts [clock s]. The step
+        predicts its own state to s_k with the model (1) and the command in force, broadcasts
+        it, waits up to ``peer_wait_s`` for the peers' states at s_k, solves, and sends its
+        command at s_k: every companion then plans from the team's states at one instant and
+        its command acts on the very state it was planned from, the information pattern of the
+        scheme (Section IV: node i knows x_t^i and its neighbours' x_t^j at t), as in
+        ``formation sim``. Planning from peers' states one period old (dead-reckoned at constant
+        velocity) made the paper scenario's first steps infeasible (issue 6). None: the peer
+        wait plus the solver time limit plus 30 ms, at most 0.9 Ts.
+    peer_wait_s : float or None
+        Longest wait for the peers' states of a step [clock s]; None: min(30 ms, Ts / 5).
     """
 
     vehicle_index: int
@@ -282,6 +294,8 @@ class RuntimeOptions:
     staging_kp: float = 1.0
     staging_v_max_m_s: float = 2.0
     ready_tolerance_m: float = 0.3
+    lead_s: float | None = None
+    peer_wait_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -386,7 +400,14 @@ class StepCore:
         self.bad_state_steps = 0
         self.consecutive_bad = 0
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
+        self._clear_commands()
+
+    def _clear_commands(self) -> None:
+        # the command in force since _u_prev_at (a step's state time) and the one before it
         self._u_prev = np.zeros(self.n)
+        self._u_prev_at = -math.inf
+        self._u_before = np.zeros(self.n)
+        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
 
     def reset_plan(self) -> None:
         """Forget the previous plan (warm start) and the emergency latch: after a link loss
@@ -399,7 +420,7 @@ class StepCore:
             cache=self.scheme.cache,
             xi_v_tolerance=self.xi_v_tolerance,
         )
-        self._u_prev = np.zeros(self.n)
+        self._clear_commands()
 
     def warm_up(self, t_ref_s: float) -> None:
         """Build and solve P_i(t) once from the current state on a throw-away scheme that
@@ -454,40 +475,63 @@ class StepCore:
             )
         return out
 
-    def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
-        """Scheme step ``k`` (scheme time k Ts, the formation reference r(k Ts)), computed for
-        the team time ``t_ref_s`` at which it runs (the scheduled time plus the loop's
-        lateness).
+    def predict_own(self, t_ref_s: float) -> tuple[np.ndarray, float]:
+        """Own state (2 n,) at team time ``t_ref_s``, predicted from the last autopilot sample
+        with the model (1) and the commands in force: the previous step's command since that
+        step's state time, the one before it until then (a sample older than the last switch).
 
-        Everything is brought to ``t_ref_s``: the own state is predicted from its receive time
-        with the model (1) and the last commanded acceleration (|dt| is a few ms: the stream
-        period plus the loop's lateness), the peers are dead-reckoned to it. Only ``t_ref_s``
-        and the receive stamps enter, so a re-run from the tlog reproduces the step.
-
-        Returns
-        -------
-        (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
+        Returns ``(x, |dt|)``; x is NaN when there is no sample or it is older (or newer) than
+        ``max_state_age_s``. Pure in the fed messages and ``t_ref_s`` (a re-run reproduces it).
         """
         n = self.n
         try:
             st = self.adapter.state()
         except StateUnavailable:
-            st = None
-        dt = math.inf if st is None else t_ref_s - st.received_at_s
-        if st is None or not abs(dt) <= self.max_state_age_s:
-            x = np.full(2 * n, np.nan)
+            return np.full(2 * n, np.nan), math.inf
+        dt = t_ref_s - st.received_at_s
+        if not abs(dt) <= self.max_state_age_s:
+            return np.full(2 * n, np.nan), abs(dt)
+        p = np.array(st.pos_ned_m[:n], dtype=float)
+        v = np.array(st.vel_ned_m_s[:n], dtype=float)
+        t = st.received_at_s
+        if t < self._u_prev_at < t_ref_s:  # the sample predates the last command's switch
+            h = self._u_prev_at - t
+            p, v = p + v * h + 0.5 * self._u_before * h * h, v + self._u_before * h
+            t = self._u_prev_at
+        h = t_ref_s - t
+        p, v = p + v * h + 0.5 * self._u_prev * h * h, v + self._u_prev * h
+        return np.concatenate([p, v]), abs(dt)
+
+    def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
+        """Scheme step ``k`` (scheme time k Ts, the formation reference r(k Ts)) for the own
+        state at team time ``t_ref_s``: the moment its command takes effect (the runtime sends
+        it then), so that the plan's x_0 is the state the command acts on.
+
+        Everything is brought to ``t_ref_s``: the own state by :meth:`predict_own`, the peers
+        dead-reckoned to it. Only ``t_ref_s`` and the receive stamps enter, so a re-run from
+        the tlog reproduces the step.
+
+        Returns
+        -------
+        (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
+        """
+        x, age = self.predict_own(t_ref_s)
+        if np.all(np.isfinite(x)):
+            self.consecutive_bad = 0
+        else:
             self.bad_state_steps += 1
             self.consecutive_bad += 1
-        else:
-            u = self._u_prev
-            p = st.pos_ned_m[:n] + st.vel_ned_m_s[:n] * dt + 0.5 * u * dt * dt
-            v = st.vel_ned_m_s[:n] + u * dt
-            x = np.concatenate([p, v])
-            self.consecutive_bad = 0
         res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
+        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
         if np.all(np.isfinite(res.u)):
+            self._u_before = self._u_prev
             self._u_prev = np.asarray(res.u, dtype=float).copy()
-        return res, x, abs(dt)
+            self._u_prev_at = t_ref_s
+        return res, x, age
+
+    def discard_command(self) -> None:
+        """The last step's command was not sent: the one before stays in force."""
+        self._u_before, self._u_prev, self._u_prev_at = self._undo
 
     def accel_ned(self, res: StepResult) -> np.ndarray:
         """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""
@@ -614,6 +658,7 @@ class _Stats:
     first_heartbeat_wall: float | None = None
     first_setpoint_wall: float | None = None
     steps: int = 0
+    late_commands: int = 0  # commands sent after their state time (the solve ran late)
     exit_reason: str = ""
 
 
@@ -661,6 +706,21 @@ class CompanionRuntime:
         self.id = self.core.id
         self.n = self.core.n
         self.period_s = scenario.model.period_s
+        ts = self.period_s
+        self.peer_wait_s = (
+            min(0.03, ts / 5) if options.peer_wait_s is None else float(options.peer_wait_s)
+        )
+        # the scenario's solver limit is wall time (launch scales it by 1 / speedup)
+        limit_clock = scenario.rhc.time_limit_s * getattr(clock, "speedup", 1.0)
+        self.lead_s = (
+            min(0.9 * ts, self.peer_wait_s + limit_clock + 0.03)
+            if options.lead_s is None
+            else float(options.lead_s)
+        )
+        if not 0.0 <= self.peer_wait_s < self.lead_s < ts:
+            raise ValueError(
+                f"need 0 <= peer_wait_s < lead_s < period: {self.peer_wait_s}, {self.lead_s}, {ts}"
+            )
         self.phase = Phase.CONNECTING
         self.stop_requested: str | None = None
         self.t0: float | None = None
@@ -714,11 +774,19 @@ class CompanionRuntime:
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGTERM, handler)
 
-    def pump_until(self, deadline: float, max_wall_s: float = 1.0) -> None:
-        """Read both links (feeding the core) until the clock reaches ``deadline``."""
+    def pump_until(
+        self,
+        deadline: float,
+        max_wall_s: float = 1.0,
+        until: Callable[[], bool] | None = None,
+    ) -> None:
+        """Read both links (feeding the core) until the clock reaches ``deadline`` (or, with
+        ``until``, as soon as it holds after a read)."""
         r_end = time.monotonic() + max_wall_s
         while True:
             self._drain()
+            if until is not None and until():
+                return
             rem = deadline - self.clock.now()
             if rem <= 0 or self.stop_requested or time.monotonic() >= r_end:
                 return
@@ -817,6 +885,8 @@ class CompanionRuntime:
             "exit_reason": self.stats.exit_reason,
             "t0_s": self.t0,
             "steps": self.stats.steps,
+            "late_commands": self.stats.late_commands,
+            "lead_s": self.lead_s,
             "late_ms": {
                 "p50": float(np.percentile(lat, 50)) if lat.size else None,
                 "p99": float(np.percentile(lat, 99)) if lat.size else None,
@@ -971,6 +1041,7 @@ class CompanionRuntime:
         self.startup()
         self._set_phase(Phase.STAGING)
         ts = self.period_s
+        lead, wait = self.lead_s, self.peer_wait_s
         next_t = self.clock.now()
         mode_cmd_at: float | None = None
         ready_since: float | None = None
@@ -1051,17 +1122,21 @@ class CompanionRuntime:
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s
-                if self.t0 is not None and now >= self.t0 - 1e-6:
+                if self.t0 is not None and now >= self.t0 - lead - 1e-6:
                     self._set_phase(Phase.FLYING)
-                    next_t = self.t0
+                    next_t = self.t0 - lead
                     continue
-                next_t = now + ts if self.t0 is None else min(now + ts, self.t0)
+                next_t = now + ts if self.t0 is None else min(now + ts, self.t0 - lead)
                 continue
             # -- flying ---------------------------------------------------------------------
-            k = int(round((next_t - self.t0) / ts))
+            # step k: its state time (and command) at s_k = t0 + k Ts; it starts `lead` before:
+            # own state predicted to s_k and broadcast, the peers' states at s_k awaited, then
+            # the solve, and the command is sent at s_k (see RuntimeOptions.lead_s)
+            base = self.t0 - lead
+            k = int(round((next_t - base) / ts))
             if k <= k_last:
                 k = k_last + 1
-            sched = self.t0 + k * ts
+            sched = base + k * ts
             if now < sched - 1e-6:
                 next_t = sched
                 continue
@@ -1071,15 +1146,30 @@ class CompanionRuntime:
                 return ExitCode.OK
             late = now - sched
             if late > ts:  # overran one or more periods: skip to the current one
-                k = int(math.floor((now - self.t0) / ts + 1e-9))
-                sched = self.t0 + k * ts
+                k = int(math.floor((now - base) / ts + 1e-9))
+                sched = base + k * ts
                 late = now - sched
-            # the step is computed for the moment it runs: a late step (load) must not plan
-            # from a state that is already history (the previous command kept acting)
-            now_us = int(round(quantize_time(now) * 1e6))
-            res, x, age = self.core.step(k, now_us * 1e-6)
+            # a step that starts too late to be ready by its state time is computed for the
+            # moment its command can act (a plan from a state that is already history is wrong)
+            t_state = max(self.t0 + k * ts, now + 0.5 * lead)
+            t_us = int(round(quantize_time(t_state) * 1e6))
+            t_ref = t_us * 1e-6
+            x_a, _ = self.core.predict_own(t_ref)
+            self._broadcast(t_ref, x_a)
+            if late < wait:
+                self.pump_until(sched + wait, until=lambda t=t_ref: self._peers_at(t))
+            res, x, age = self.core.step(k, t_ref)
             self._last_result = res
             accel = self.core.accel_ned(res)
+            if self.clock.now() < t_ref:
+                self.clock.sleep_until(t_ref)  # no reads: the re-run must see what the step saw
+            else:
+                self.stats.late_commands += 1
+            if ap.heartbeat_age_s() > o.heartbeat_lost_s:
+                # the autopilot fell silent while the step ran: no plan into a lost link
+                self.core.discard_command()
+                next_t = self.clock.now()
+                continue
             tb = self._time_boot_ms()
             if o.setpoint_mode == "velaccel" and np.all(np.isfinite(x)):
                 vel = np.zeros(3)
@@ -1089,12 +1179,16 @@ class CompanionRuntime:
                 ap.send_accel_setpoint(accel, tb, z_hold_ned_m=self._zh())
             late_ms = 1e3 * self.clock.wall_s(late)
             if self.tlog is not None:
-                self.tlog.write_msg(self.core.record(k, now_us, res, x, age, late_ms))
-            self._broadcast(now_us * 1e-6, x)
+                self.tlog.write_msg(self.core.record(k, t_us, res, x, age, late_ms))
             self.stats.late_ms.append(late_ms)
             self.stats.steps += 1
             k_last = k
-            next_t = self.t0 + (k + 1) * ts
+            next_t = base + (k + 1) * ts
+
+    def _peers_at(self, t_s: float) -> bool:
+        """Every peer that is not stale has sent its state for ``t_s`` (this step's)."""
+        views = self.core.peers.snapshot(t_s)
+        return all(v.stale or v.state.time_s >= t_s - 1e-6 for v in views)
 
     def _zh(self) -> float | None:
         return self.core.z_hold_ned_m if self.n == 2 else None
