@@ -400,6 +400,7 @@ class StepCore:
         self.bad_state_steps = 0
         self.consecutive_bad = 0
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
+        self._boot_clock: tuple[float | None, float, float] = (None, -math.inf, -math.inf)
         self._clear_commands()
 
     def _clear_commands(self) -> None:
@@ -443,8 +444,26 @@ class StepCore:
     def feed(self, msg: Any, now_s: float) -> None:
         """One received message (autopilot or peer) at team time ``now_s``."""
         self.adapter.process(msg)
+        if getattr(self.adapter, "_lpn", None) is msg:  # an own state the adapter accepted
+            self._track_boot_clock(int(msg.time_boot_ms) * 1e-3, now_s)
         if msg.get_srcComponent() == COMPANION_COMPID and msg.get_srcSystem() != self.id:
             self.peers.update(msg, now_s)
+
+    def _track_boot_clock(self, boot_s: float, rx_s: float) -> None:
+        """Team time of the autopilot's ``time_boot_ms``: the smallest receive delay seen
+        (a minimum that may creep up by 1 ms/s, for drift; reset by a reboot or a clock step).
+
+        A state read after it queued (the loop does not read while a step solves and waits for
+        its send time) is then dated when it was measured, not when it was read: dated by the
+        read, the prediction to the step's time fell short by the queueing time (12 ms, 1 cm at
+        the paper's speed, more than the paper scenario's first-steps margin)."""
+        d = rx_s - boot_s
+        off, boot_prev, rx_prev = self._boot_clock
+        if off is None or boot_s < boot_prev or d > off + 1.0:
+            off = d
+        else:
+            off = min(d, off + 1e-3 * max(0.0, rx_s - rx_prev))
+        self._boot_clock = (off, boot_s, rx_s)
 
     def own_state(self) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(pos (3,), vel (3,), age_s) in the team frame, or None if unavailable."""
@@ -488,12 +507,15 @@ class StepCore:
             st = self.adapter.state()
         except StateUnavailable:
             return np.full(2 * n, np.nan), math.inf
-        dt = t_ref_s - st.received_at_s
+        t = st.received_at_s
+        off = self._boot_clock[0]
+        if off is not None:  # when it was measured (see _track_boot_clock), never after the read
+            t = min(t, st.time_boot_ms * 1e-3 + off)
+        dt = t_ref_s - t
         if not abs(dt) <= self.max_state_age_s:
             return np.full(2 * n, np.nan), abs(dt)
         p = np.array(st.pos_ned_m[:n], dtype=float)
         v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        t = st.received_at_s
         if t < self._u_prev_at < t_ref_s:  # the sample predates the last command's switch
             h = self._u_prev_at - t
             p, v = p + v * h + 0.5 * self._u_before * h * h, v + self._u_before * h
