@@ -137,6 +137,15 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _INF = highspy.kHighsInf
+_FEAS_TOL = 1e-7  # HiGHS's default primal_feasibility_tolerance
+_INT_TOL = 1e-6  # a binary this close to 0 or 1 counts as integral (as in the B&B)
+_BASIS_KINDS = (
+    highspy.HighsBasisStatus.kLower,
+    highspy.HighsBasisStatus.kBasic,
+    highspy.HighsBasisStatus.kUpper,
+    highspy.HighsBasisStatus.kZero,
+)
+_BASIS_KIND_BY_INT = {int(k): k for k in highspy.HighsBasisStatus.__members__.values()}
 
 SPEED_TABLE = __doc__[__doc__.index("Speed techniques") :]
 
@@ -228,11 +237,13 @@ class LocalProblemParams:
     highs_heuristics: bool = False  # HiGHS primal heuristics (RINS, RENS, FJ, ...)
     lp_dive: bool = True  # LP bound + rounding before branch and bound
     lp_presolve: bool = False  # presolve for the re-solved LPs (off: simplex hot start)
-    root_lp_presolve: bool = True  # presolve for the root LP relaxation
+    root_lp_presolve: bool = False  # presolve for the root LP (helped the full model only)
     branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
     xi_v_plan_margin: float = 0.0  # planned speeds (k >= 1) inside (1 - margin) Xi_v
+    reduced_lp: bool = True  # HiGHS sees only the free columns and live rows of each instance
+    reduced_lp_memory: bool = True  # its root LP starts from the previous instance's basis
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
@@ -376,25 +387,21 @@ def reachable_intervals(
     lo, hi : ndarray, shape (m, N + 1, n)
     """
     n = x0.shape[1] // 2
+    m = x0.shape[0]
     Ts = period_s
-    p_hi = x0[:, :n].copy()
-    v_hi = x0[:, n:].copy()
-    p_lo = p_hi.copy()
-    v_lo = v_hi.copy()
-    lo = np.empty((x0.shape[0], horizon + 1, n))
-    hi = np.empty_like(lo)
-    lo[:, 0] = p_lo
-    hi[:, 0] = p_hi
+    # rows 0..m-1 the upper extreme, m..2m-1 the lower one, stepped together
+    pos = np.concatenate([x0[:, :n], x0[:, :n]])
+    vel = np.concatenate([x0[:, n:], x0[:, n:]])
+    target = np.concatenate([np.broadcast_to(v_max, (m, n)), -np.broadcast_to(v_max, (m, n))])
+    out = np.empty((2 * m, horizon + 1, n))
+    out[:, 0] = pos
+    half = 0.5 * Ts**2
     for k in range(horizon):
-        u = np.clip((v_max - v_hi) / Ts, -a_max, a_max)
-        p_hi = p_hi + Ts * v_hi + 0.5 * Ts**2 * u
-        v_hi = v_hi + Ts * u
-        u = np.clip((-v_max - v_lo) / Ts, -a_max, a_max)
-        p_lo = p_lo + Ts * v_lo + 0.5 * Ts**2 * u
-        v_lo = v_lo + Ts * u
-        lo[:, k + 1] = p_lo
-        hi[:, k + 1] = p_hi
-    return lo, hi
+        u = np.clip((target - vel) / Ts, -a_max, a_max)
+        pos = pos + Ts * vel + half * u
+        vel = vel + Ts * u
+        out[:, k + 1] = pos
+    return out[m:], out[:m]
 
 
 def right_of_way_side(
@@ -485,6 +492,29 @@ def validate_input(params: LocalProblemParams, inp: LocalInput) -> dict:
 # ------------------------------------------------------------------------------ the structure
 
 
+def _xi_box(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-axis bounds (lo, hi), each (n,), when Xi_v = {H v <= h} is an axis-aligned box (every
+    row of H has one nonzero, every axis is bounded both ways); else None."""
+    if H.size == 0:
+        return None
+    nz = H != 0.0
+    if not np.all(nz.sum(axis=1) == 1):
+        return None
+    n = H.shape[1]
+    lo = np.full(n, -np.inf)
+    hi = np.full(n, np.inf)
+    for r in range(H.shape[0]):
+        a = int(np.flatnonzero(nz[r])[0])
+        bound = h[r] / H[r, a]
+        if H[r, a] > 0:
+            hi[a] = min(hi[a], bound)
+        else:
+            lo[a] = max(lo[a], bound)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+        return None  # unbounded or empty: keep the rows and let HiGHS decide
+    return lo, hi
+
+
 class _Structure:
     """Columns and rows of P_i(t) for (N, k neighbours, o obstacles, n axes): built once."""
 
@@ -549,12 +579,15 @@ class _Structure:
                     for c in range(nu):
                         if B[r, c] != 0.0:
                             put(row, self.U[v, k, c], -B[r, c])
-        # (16c)(16d) Xi_v: H v_k <= h, k = 0..N
+        # (16c)(16d) Xi_v: H v_k <= h, k = 0..N. A box Xi_v (every row of H on one axis, the
+        # per-axis design of sets.py) is column bounds instead: a third fewer LP rows.
         H = p.xi_v_H
-        self.R_xi = new_rows((nv, N + 1, H.shape[0]))
+        self.xi_box = _xi_box(H, p.xi_v_h)
+        n_xi_rows = 0 if self.xi_box is not None else H.shape[0]
+        self.R_xi = new_rows((nv, N + 1, n_xi_rows))
         for v in range(nv):
             for k in range(N + 1):
-                for r in range(H.shape[0]):
+                for r in range(n_xi_rows):
                     for a in range(n):
                         if H[r, a] != 0.0:
                             put(self.R_xi[v, k, r], self.X[v, k, n + a], H[r, a])
@@ -662,6 +695,7 @@ class _Data:
     free_groups: np.ndarray  # (f,) disjunction id of each free binary
     free_steps: np.ndarray  # (f,) step index (k - 1) of each free binary
     integrality: np.ndarray | None = None  # (ncol,) for the MIP: free binaries only
+    x0_outside_xi: bool = False  # a measured nominal speed outside a box Xi_v: infeasible
 
 
 def _speed_boxes(params: LocalProblemParams, relax: bool) -> np.ndarray:
@@ -700,6 +734,40 @@ def _xi_extents(params: LocalProblemParams) -> np.ndarray:
     return ext
 
 
+def _templates(
+    st: _Structure, p: LocalProblemParams, relax: bool, vbox: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Column and row bounds that are the same in every instance (cached on the structure):
+    the nominal boxes (2) with a box Xi_v for k >= 1, binaries and eps in [0, 1], dynamics
+    rows = 0; everything else free."""
+    cache = st.__dict__.setdefault("_templates", {})
+    if relax in cache:
+        return cache[relax]
+    n = st.n
+    col_lb = np.full(st.ncol, -_INF)
+    col_ub = np.full(st.ncol, _INF)
+    row_lb = np.full(st.nrow, -_INF)
+    row_ub = np.full(st.nrow, _INF)
+    col_lb[st.U] = -p.a_nominal_m_s2
+    col_ub[st.U] = p.a_nominal_m_s2
+    lo_v, hi_v = -vbox, vbox
+    if not relax and st.xi_box is not None:
+        keep = 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
+        lo_v = np.maximum(lo_v, keep * st.xi_box[0])
+        hi_v = np.minimum(hi_v, keep * st.xi_box[1])
+    col_lb[st.X[:, 1:, n:]] = lo_v
+    col_ub[st.X[:, 1:, n:]] = hi_v
+    for cols in (st.EPS, st.BP, st.BO):
+        col_lb[cols] = 0.0
+        col_ub[cols] = 1.0
+    row_lb[st.R_dyn] = 0.0
+    row_ub[st.R_dyn] = 0.0
+    for a in (col_lb, col_ub, row_lb, row_ub):
+        a.setflags(write=False)
+    cache[relax] = (col_lb, col_ub, row_lb, row_ub)
+    return cache[relax]
+
+
 def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool) -> _Data:
     """Bounds, right-hand sides and big-M coefficients of one instance (see module doc)."""
     p = params
@@ -707,18 +775,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     ns = st.ns
     em = np.concatenate([[False], d["emergency"]])
     X0 = np.vstack([d["x_self"][None], d["x_neighbours"]])
-    col_lb = np.full(st.ncol, -_INF)
-    col_ub = np.full(st.ncol, _INF)
-    row_lb = np.full(st.nrow, -_INF)
-    row_ub = np.full(st.nrow, _INF)
-    cost = st.cost.copy()
-
     vbox = _speed_boxes(p, relax)
-    # nominal boxes (2) and (16e)
-    col_lb[st.U] = -p.a_nominal_m_s2
-    col_ub[st.U] = p.a_nominal_m_s2
-    col_lb[st.X[:, 1:, n:]] = -vbox
-    col_ub[st.X[:, 1:, n:]] = vbox
+    col_lb, col_ub, row_lb, row_ub = (a.copy() for a in _templates(st, p, relax, vbox))
+    cost = st.cost.copy()
     col_lb[st.X[:, 0]] = X0
     col_ub[st.X[:, 0]] = X0
     em_states = {}
@@ -736,14 +795,19 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         col_ub[st.U[v]] = us
         traj_lo[v] = xs[:, :n]
         traj_hi[v] = xs[:, :n]
-    # dynamics rows = 0
-    row_lb[st.R_dyn] = 0.0
-    row_ub[st.R_dyn] = 0.0
-    # Xi_v (16c)(16d) for nominal vehicles, unless relaxed (V-A)
-    if not relax:
+    # Xi_v (16c)(16d) for nominal vehicles, unless relaxed (V-A); a box Xi_v is in the
+    # template's velocity bounds (an emergency neighbour's are overwritten by its rollout)
+    x0_outside = False
+    if not relax and st.xi_box is None:
         ub_xi = np.tile(p.xi_v_h, (st.N + 1, 1))
         ub_xi[1:] *= 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
         row_ub[st.R_xi[nom]] = ub_xi
+    elif not relax:
+        lo_b, hi_b = st.xi_box
+        # k = 0 is the measured speed: outside the box, P_i(t) is infeasible (HiGHS's primal
+        # feasibility tolerance, as the rows had)
+        v0 = X0[nom, n:]
+        x0_outside = bool(np.any(v0 > hi_b + _FEAS_TOL) or np.any(v0 < lo_b - _FEAS_TOL))
     # 1-norm targets
     t = np.zeros(len(st.abs_kind))
     slots = np.vstack([d["slot_self"][None], d["slot_nb"]])
@@ -760,13 +824,6 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         row_lb[st.R_abs[:, 0]] = -t
         row_lb[st.R_abs[:, 1]] = t
 
-    # binaries default [0, 1]; eps [0, 1]
-    col_lb[st.EPS] = 0.0
-    col_ub[st.EPS] = 1.0
-    col_lb[st.BP] = 0.0
-    col_ub[st.BP] = 1.0
-    col_lb[st.BO] = 0.0
-    col_ub[st.BO] = 1.0
     sides_a = np.arange(ns) // 2
     sides_sg = np.where(np.arange(ns) % 2 == 0, 1.0, -1.0)
     c_pair = 2 * p.zone_half_width_m + p.d_safe_m
@@ -819,17 +876,17 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         col_ub[bcols[impossible]] = 0.0
         # guaranteed pair/steps: fix one guaranteed side to 1 (preferred if possible)
         if any_g.any():
-            g_idx = np.argwhere(any_g)
-            for m_i, k in g_idx:
-                gs = np.flatnonzero(guaranteed[m_i, k])
-                pr = pref[m_i] if pref is not None else -1
-                s_fix = pr if pr in gs else gs[0]
-                col_lb[bcols[m_i, k]] = 0.0
-                col_ub[bcols[m_i, k]] = 0.0
-                col_lb[bcols[m_i, k, s_fix]] = 1.0
-                col_ub[bcols[m_i, k, s_fix]] = 1.0
-                if eps_cols is not None:
-                    col_ub[eps_cols[m_i, k]] = 0.0
+            gm, gk = np.nonzero(any_g)
+            s_fix = np.argmax(guaranteed[gm, gk], axis=1)  # first guaranteed side
+            if pref is not None:
+                pr = np.asarray(pref)[gm]
+                s_fix = np.where(guaranteed[gm, gk, pr], pr, s_fix)
+            col_lb[bcols[gm, gk]] = 0.0
+            col_ub[bcols[gm, gk]] = 0.0
+            col_lb[bcols[gm, gk, s_fix]] = 1.0
+            col_ub[bcols[gm, gk, s_fix]] = 1.0
+            if eps_cols is not None:
+                col_ub[eps_cols[gm, gk]] = 0.0
         # free sides: row active with M = c - L (kept >= 1e-3 for a side already guaranteed;
         # the row lower bound c - M keeps "b = 1 <=> side holds" exact)
         M = np.maximum(c_req - L_use, 1e-3)
@@ -892,27 +949,30 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         m = p.obstacle_margin_m
         # sigma p_a >= c_s with c_+ = max_a + m, c_- = -min_a + m
         c_obs = np.where(sides_sg > 0, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
-        for v in range(nv):
-            if em[v]:
-                col_ub[st.BO[v]] = 0.0
-                continue
-            lo_v = traj_lo[v, 1:][:, sides_a]  # (N, ns)
-            hi_v = traj_hi[v, 1:][:, sides_a]
-            Lv = np.where(sides_sg > 0, lo_v, -hi_v)[None]  # (1, N, ns)
-            Uv = np.where(sides_sg > 0, hi_v, -lo_v)[None]
-            for o in range(st.n_obs):
-                cc = c_obs[o][None, None, :]
-                place(
-                    Lv,
-                    Uv,
-                    cc,
-                    cc,
-                    st.R_obs[v, o][None],
-                    st.BO[v, o][None],
-                    st.R_obs_sum[v, o][None],
-                    None,
-                    None,
-                )
+        col_ub[st.BO[em]] = 0.0
+        if len(nom):  # every (nominal vehicle, obstacle) at once, vehicle-major as the groups
+            lo_v = traj_lo[nom, 1:][..., sides_a]  # (m, N, ns)
+            hi_v = traj_hi[nom, 1:][..., sides_a]
+            Lv = np.where(sides_sg > 0, lo_v, -hi_v)
+            Uv = np.where(sides_sg > 0, hi_v, -lo_v)
+            no = st.n_obs
+            shape = (len(nom) * no, N, ns)
+            Lvo = np.broadcast_to(Lv[:, None], (len(nom), no, N, ns)).reshape(shape)
+            Uvo = np.broadcast_to(Uv[:, None], (len(nom), no, N, ns)).reshape(shape)
+            cc = np.broadcast_to(c_obs[None, :, None, :], (len(nom), no, 1, ns)).reshape(
+                len(nom) * no, 1, ns
+            )
+            place(
+                Lvo,
+                Uvo,
+                cc,
+                cc,
+                st.R_obs[nom].reshape(shape),
+                st.BO[nom].reshape(shape),
+                st.R_obs_sum[nom].reshape(shape[:2]),
+                None,
+                None,
+            )
     coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)
@@ -932,6 +992,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         coeff_cols.astype(np.int32),
         groups,
         steps,
+        x0_outside_xi=x0_outside,
     )
 
 
@@ -1002,9 +1063,27 @@ class LocalProblem:
         LocalProblem.n_builds_total += 1
         self._last_cost = self.st.cost.copy()
         self._last_integ = self.st.integrality.copy()
-        self._all_continuous = np.zeros_like(self._last_integ)
         self._mip_integrality = self._last_integ
+        self._continuous = np.zeros_like(self._last_integ)
         self.lp_dive = bool(params.lp_dive)
+        self.reduced = bool(params.reduced_lp)
+        # full column index -> model column (identity unless the reduced LP is loaded)
+        self._kc = np.arange(self.st.ncol, dtype=np.int32)
+        self._pos = self._kc.copy()
+        self._xf = np.zeros(self.st.ncol)  # values of the columns not in the model
+        self._init_matrix()
+        self._kr: np.ndarray | None = None  # rows of the reduced model (None: not built yet)
+        self._pos_r: np.ndarray | None = None
+        # two HiGHS objects: the structure's model, updated in place (pure LPs, hot-started from
+        # the previous step), and the reduced model of an instance with free binaries
+        self._active = "full"
+        self._saved: dict[str, tuple] = {}
+        if self.reduced:
+            full = self._state()
+            self.h = _new_highs()
+            self._set_options()
+            self._active, self._saved["full"] = "reduced", full
+            self._use("full")
 
     def _set_options(self) -> None:
         h, p = self.h, self.params
@@ -1027,6 +1106,8 @@ class LocalProblem:
 
         A = csc_matrix((st.A_vals, (st.A_rows, st.A_cols)), shape=(st.nrow, st.ncol))
         A.sum_duplicates()
+        A.sort_indices()
+        self._A = A
         lb = np.zeros(st.ncol)
         ub = np.ones(st.ncol)
         rl = np.full(st.nrow, -_INF)
@@ -1049,6 +1130,189 @@ class LocalProblem:
             st.integrality,
         )
 
+    def _init_matrix(self) -> None:
+        """Entry arrays of the constraint matrix for the reduced LP: the column of every entry
+        and, for each binary, the position of its big-M entry (in its side row)."""
+        A, st = self._A, self.st
+        self._A_col = np.repeat(np.arange(st.ncol), np.diff(A.indptr))
+        self._A_row = A.indices
+        big_m_pos = np.full(st.ncol, -1, dtype=np.int64)
+        side_rows = np.concatenate([st.R_pair.ravel(), st.R_obs.ravel()])
+        side_cols = np.concatenate([st.BP.ravel(), st.BO.ravel()])
+        for r, c in zip(side_rows.tolist(), side_cols.tolist(), strict=True):
+            lo, hi = A.indptr[c], A.indptr[c + 1]
+            big_m_pos[c] = lo + int(np.flatnonzero(A.indices[lo:hi] == r)[0])
+        self._big_m_pos = big_m_pos
+
+    _STATE = ("h", "_kc", "_pos", "_xf", "_last_integ", "_presolve_now")
+
+    def _state(self) -> tuple:
+        return tuple(getattr(self, a) for a in self._STATE)
+
+    def _use(self, which: str) -> None:
+        """Make the full or the reduced HiGHS object (and its column map) the active one."""
+        if which == self._active:
+            return
+        self._saved[self._active] = self._state()
+        for a, v in zip(self._STATE, self._saved[which], strict=True):
+            setattr(self, a, v)
+        self._active = which
+
+    def _load_full(self, data: _Data) -> None:
+        """Update the structure's model in place: bounds, costs, big-M coefficients."""
+        self._use("full")
+        h, st = self.h, self.st
+        idx_c = np.arange(st.ncol, dtype=np.int32)
+        idx_r = np.arange(st.nrow, dtype=np.int32)
+        h.changeColsBounds(st.ncol, idx_c, data.col_lb, data.col_ub)
+        h.changeRowsBounds(st.nrow, idx_r, data.row_lb, data.row_ub)
+        changed = np.flatnonzero(data.cost != self._last_cost).astype(np.int32)
+        if len(changed):
+            h.changeColsCost(len(changed), changed, data.cost[changed])
+            self._last_cost = data.cost
+        for r, c, v in zip(
+            data.coeff_rows.tolist(),
+            data.coeff_cols.tolist(),
+            data.coeff_vals.tolist(),
+            strict=True,
+        ):
+            h.changeCoeff(r, c, v)
+
+    def _load_reduced(self, data: _Data) -> bool:
+        """Pass HiGHS only what this instance leaves open (our own presolve, exact).
+
+        Columns fixed by their bounds (x_0, emergency neighbours, pruned binaries, eps of
+        guaranteed pairs) are substituted into the row bounds; rows left with no free column
+        (switched-off side rows, finished disjunctions, the rollout of an emergency neighbour)
+        are dropped after checking them. Measured on the benchmark instances: 364 x 464 of the
+        742 x 890 structure, and about half the time per hot-started LP (the per-run overhead and
+        the per-iteration cost of HiGHS both grow with the model size). Returns False when a
+        dropped row is violated: the instance is infeasible.
+        """
+        st = self.st
+        vals = self._A.data.copy()
+        vals[self._big_m_pos[data.coeff_cols]] = data.coeff_vals
+        fixed = data.col_lb == data.col_ub
+        xf = np.where(fixed, data.col_lb, 0.0)
+        act = np.bincount(self._A_row, weights=vals * xf[self._A_col], minlength=st.nrow)
+        keep_entry = ~fixed[self._A_col]
+        has_free = np.bincount(self._A_row[keep_entry], minlength=st.nrow) > 0
+        bounded = (data.row_lb > -_INF) | (data.row_ub < _INF)
+        dead = bounded & ~has_free
+        if dead.any():
+            tol = 1e-6 * (1.0 + np.abs(act[dead]))
+            if np.any(act[dead] < data.row_lb[dead] - tol) or np.any(
+                act[dead] > data.row_ub[dead] + tol
+            ):
+                return False
+        live = bounded & has_free
+        kc = np.flatnonzero(~fixed).astype(np.int32)
+        kr = np.flatnonzero(live).astype(np.int32)
+        offset = float(data.cost @ xf)
+        rl = data.row_lb[kr] - act[kr]
+        ru = data.row_ub[kr] - act[kr]
+        self._use("reduced")
+        h = self.h
+        if self._kr is not None and np.array_equal(kc, self._kc) and np.array_equal(kr, self._kr):
+            # Same columns and rows as the model HiGHS holds (measured: 84 % of the steps in
+            # the paper scenario): update it in place, so that HiGHS keeps its basis.
+            nc, nr = len(kc), len(kr)
+            h.changeColsBounds(nc, np.arange(nc, dtype=np.int32), data.col_lb[kc], data.col_ub[kc])
+            h.changeRowsBounds(nr, np.arange(nr, dtype=np.int32), rl, ru)
+            cost = data.cost[kc]
+            ch = np.flatnonzero(cost != self._red_cost).astype(np.int32)
+            if len(ch):
+                h.changeColsCost(len(ch), ch, cost[ch])
+                self._red_cost = cost
+            h.changeObjectiveOffset(offset)
+            mr = self._pos_r[data.coeff_rows].tolist()
+            mc = self._pos[data.coeff_cols].tolist()
+            for r, c, v in zip(mr, mc, data.coeff_vals.tolist(), strict=True):
+                h.changeCoeff(r, c, v)
+            self._xf = xf
+            return True
+        memory = self._read_basis() if self._kr is not None else None
+        pos_c = np.full(st.ncol, -1, dtype=np.int32)
+        pos_c[kc] = np.arange(len(kc), dtype=np.int32)
+        pos_r = np.full(st.nrow, -1, dtype=np.int32)
+        pos_r[kr] = np.arange(len(kr), dtype=np.int32)
+        ent = keep_entry & live[self._A_row]
+        new_col = pos_c[self._A_col[ent]]
+        start = np.zeros(len(kc) + 1, dtype=np.int32)
+        np.cumsum(np.bincount(new_col, minlength=len(kc)), out=start[1:])
+        h.passModel(
+            len(kc),
+            len(kr),
+            int(ent.sum()),
+            int(highspy.MatrixFormat.kColwise),
+            int(highspy.ObjSense.kMinimize),
+            offset,
+            data.cost[kc],
+            data.col_lb[kc],
+            data.col_ub[kc],
+            rl,
+            ru,
+            start,
+            pos_r[self._A_row[ent]],
+            vals[ent],
+            np.zeros(len(kc), dtype=np.int32),
+        )
+        self._red_cost = data.cost[kc]
+        self._kc, self._pos, self._xf, self._kr, self._pos_r = kc, pos_c, xf, kr, pos_r
+        self._last_integ = np.zeros(st.ncol, dtype=np.int32)
+        if memory is not None and self.params.reduced_lp_memory:
+            self._start_from(memory, data)
+        return True
+
+    def _read_basis(self) -> tuple | None:
+        """The basis HiGHS holds for the current reduced model, with its column and row maps
+        (int8 statuses), or None when it has none."""
+        bas = self.h.getBasis()
+        if not bas.valid:
+            return None
+        cs = np.fromiter(map(int, bas.col_status), dtype=np.int8, count=len(self._kc))
+        rs = np.fromiter(map(int, bas.row_status), dtype=np.int8, count=len(self._kr))
+        return cs, self._pos, rs, self._pos_r
+
+    def _start_from(self, memory: tuple, data: _Data) -> None:
+        """Start HiGHS on the reduced model just passed from the previous model's basis
+        (``memory`` from :meth:`_read_basis`): kept columns and rows take their old status, new
+        columns are nonbasic at a bound and new rows basic; then as many row slacks are made
+        basic (or columns nonbasic) as the basic count is off, and HiGHS's factorization repairs
+        what is left singular. Measured in the paper scenario: the root LP takes a few dozen
+        iterations instead of about 400 from the slack basis."""
+        old_c, old_pos_c, old_r, old_pos_r = memory
+        lower, basic, upper, zero = (int(k) for k in _BASIS_KINDS)
+        lb = data.col_lb[self._kc]
+        ub = data.col_ub[self._kc]
+        at_bound = np.where(lb > -_INF, lower, np.where(ub < _INF, upper, zero)).astype(np.int8)
+        j = old_pos_c[self._kc]
+        c2 = np.where(j >= 0, old_c[np.maximum(j, 0)], at_bound)
+        j = old_pos_r[self._kr]
+        r2 = np.where(j >= 0, old_r[np.maximum(j, 0)], basic).astype(np.int8)
+        diff = len(r2) - int(np.count_nonzero(c2 == basic)) - int(np.count_nonzero(r2 == basic))
+        if diff > 0:
+            r2[np.flatnonzero(r2 != basic)[:diff]] = basic
+        elif diff < 0:
+            k = np.flatnonzero(c2 == basic)[:-diff]
+            c2[k] = at_bound[k]
+        kinds = _BASIS_KIND_BY_INT
+        b = highspy.HighsBasis()
+        b.col_status = [kinds[v] for v in c2.tolist()]
+        b.row_status = [kinds[v] for v in r2.tolist()]
+        b.valid = True
+        self.h.setBasis(b)
+
+    def _cols(self, full_idx: np.ndarray) -> np.ndarray:
+        """Model column indices of full-structure columns (all free, so all in the model)."""
+        return self._pos[full_idx]
+
+    def _x(self) -> np.ndarray:
+        """The model's primal solution as a full-structure column vector."""
+        x = self._xf.copy()
+        x[self._kc] = self.h.getSolution().col_value
+        return x
+
     # ---------------------------------------------------------------------------------- solve
 
     def solve(self, inp: LocalInput, warm_start: LocalResult | None = None) -> LocalResult:
@@ -1067,23 +1331,14 @@ class LocalProblem:
                 f"({d['x_neighbours'].shape[0]}, {d['obstacles'].shape[0]})"
             )
         data = build_data(st, p, d, bool(inp.relax_xi_v))
-        h = self.h
-        idx_c = np.arange(st.ncol, dtype=np.int32)
-        idx_r = np.arange(st.nrow, dtype=np.int32)
+        if data.x0_outside_xi:
+            self.n_solves += 1
+            return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, 0.0)
         try:
-            h.changeColsBounds(st.ncol, idx_c, data.col_lb, data.col_ub)
-            h.changeRowsBounds(st.nrow, idx_r, data.row_lb, data.row_ub)
-            changed = np.flatnonzero(data.cost != self._last_cost).astype(np.int32)
-            if len(changed):
-                h.changeColsCost(len(changed), changed, data.cost[changed])
-                self._last_cost = data.cost
-            for r, c, v in zip(
-                data.coeff_rows.tolist(),
-                data.coeff_cols.tolist(),
-                data.coeff_vals.tolist(),
-                strict=True,
-            ):
-                h.changeCoeff(r, c, v)
+            if not self.reduced or data.n_free == 0:
+                self._load_full(data)  # a pure LP: hot-started from the previous one
+            elif not self._load_reduced(data):
+                return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, 0.0)
             # fixed binaries (lb == ub) are declared continuous: same feasible set, less MIP work
             integ = st.integrality.copy()
             integ[data.col_lb == data.col_ub] = 0
@@ -1096,9 +1351,11 @@ class LocalProblem:
             self.n_solves += 1
 
     def _set_integrality(self, integ: np.ndarray) -> None:
-        ch = np.flatnonzero(integ != self._last_integ).astype(np.int32)
+        """Integrality (full-structure vector) of the model's columns."""
+        ch = np.flatnonzero(integ[self._kc] != self._last_integ[self._kc])
         if len(ch):
-            self.h.changeColsIntegrality(len(ch), ch, integ[ch])
+            cols = self._kc[ch]
+            self.h.changeColsIntegrality(len(ch), ch.astype(np.int32), integ[cols])
             self._last_integ = integ
 
     def _run(self, budget_s: float, relaxation: bool, root: bool = False) -> float:
@@ -1109,7 +1366,7 @@ class LocalProblem:
         """
         h = self.h
         if relaxation:
-            self._set_integrality(self._all_continuous)
+            self._set_integrality(self._continuous)
         else:
             self._set_integrality(self._mip_integrality)
         # re-solved LPs: no presolve, so that the simplex hot-starts from the previous basis
@@ -1166,14 +1423,19 @@ class LocalProblem:
                 return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, used)
             if ms == highspy.HighsModelStatus.kOptimal:
                 bound = float(h.getInfo().objective_function_value)
-                x_lp = np.asarray(h.getSolution().col_value)
+                x_lp = self._x()
+                bv = x_lp[free_b]
+                if np.all(np.minimum(bv, 1.0 - bv) <= _INT_TOL):
+                    # the relaxation's optimum is integral: it is the MILP's optimum
+                    return self._make(SolveStatus.OPTIMAL, data, x_lp, bound, 0.0, 0, used)
                 fix_lb, fix_ub = self._round(x_lp, data)
-                h.changeColsBounds(len(free_b), free_b, fix_lb, fix_ub)
+                free_m = self._cols(free_b)
+                h.changeColsBounds(len(free_b), free_m, fix_lb, fix_ub)
                 used += self._run(max(budget - used, 1e-6), relaxation=True)
                 if h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
                     inc_obj = float(h.getInfo().objective_function_value)
-                    inc_x = np.asarray(h.getSolution().col_value).copy()
-                h.changeColsBounds(len(free_b), free_b, data.col_lb[free_b], data.col_ub[free_b])
+                    inc_x = self._x()
+                h.changeColsBounds(len(free_b), free_m, data.col_lb[free_b], data.col_ub[free_b])
                 if inc_x is not None:
                     gap = (inc_obj - bound) / max(1.0, abs(inc_obj))
                     if gap <= p.mip_rel_gap:
@@ -1232,13 +1494,14 @@ class LocalProblem:
         """
         h, p = self.h, self.params
         free_b = data.free_cols
+        free_m = self._cols(free_b)
         groups = data.free_groups
         lb0 = data.col_lb[free_b]
         ub0 = data.col_ub[free_b]
         gid, g_start = np.unique(groups, return_index=True)
         order = np.argsort(groups, kind="stable")
         members = np.split(order, np.searchsorted(groups[order], gid)[1:])
-        tol_int = 1e-6
+        tol_int = _INT_TOL
         used = 0.0
         n_lps = 0
 
@@ -1270,7 +1533,7 @@ class LocalProblem:
                     grp = members[np.searchsorted(gid, groups[gi])]
                     ub[grp] = 0.0
                     lb[gi] = ub[gi] = 1.0
-                h.changeColsBounds(len(free_b), free_b, lb, ub)
+                h.changeColsBounds(len(free_b), free_m, lb, ub)
                 used += self._run(max(budget_s - used, 1e-6), relaxation=True)
                 n_lps += 1
                 if h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
@@ -1278,7 +1541,7 @@ class LocalProblem:
                 z = float(h.getInfo().objective_function_value)
                 if z >= cutoff():
                     continue
-                x_node = np.asarray(h.getSolution().col_value).copy()
+                x_node = self._x()
             else:
                 z = parent_z
             bv = x_node[free_b]
@@ -1312,12 +1575,12 @@ class LocalProblem:
                 continue
             for gi in sides[::-1]:  # best side popped first
                 stack.append((fixed + (int(gi),), z, None))
-        h.changeColsBounds(len(free_b), free_b, lb0, ub0)
+        h.changeColsBounds(len(free_b), free_m, lb0, ub0)
         return finished, inc_x, inc_obj, n_lps, used
 
     def _full_solution(self, x: np.ndarray) -> highspy.HighsSolution:
         sol = highspy.HighsSolution()
-        sol.col_value = x.tolist()
+        sol.col_value = x[self._kc].tolist()
         sol.value_valid = True
         return sol
 
@@ -1368,7 +1631,7 @@ class LocalProblem:
         else:
             status = SolveStatus.ERROR
         if has_sol and status in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
-            x = np.asarray(h.getSolution().col_value)
+            x = self._x()
             obj = float(info.objective_function_value)
             gap = float(info.mip_gap)
             if status is SolveStatus.OPTIMAL and not (math.isfinite(gap) and gap >= 0.0):
@@ -1492,8 +1755,11 @@ class LocalProblem:
                     val.append(b.ravel())
         if not idx:
             return False
-        ii = np.concatenate(idx).astype(np.int32)
+        ii = np.concatenate(idx)
         vv = np.concatenate(val)
+        in_model = self._pos[ii] >= 0  # fixed columns are not in a reduced model
+        ii = self._pos[ii[in_model]].astype(np.int32)
+        vv = vv[in_model]
         status = self.h.setSolution(len(ii), ii, vv)
         return status != highspy.HighsStatus.kError
 

@@ -332,6 +332,7 @@ class DeadlockRecovery:
                 del self._hist[vid]
 
         if self._order:
+            self._merge_stuck(t_s, pos)
             return self._in_episode(t_s, pos)
         if t_s < self._cooldown_until:
             return _NORMAL
@@ -345,6 +346,24 @@ class DeadlockRecovery:
         self._turn_hist.clear()
         self._hold_pos = None
         return self._in_episode(t_s, pos)
+
+    def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
+        """Peers found stuck next to the cluster after the episode began join it, last.
+
+        Two vehicles rarely find themselves stuck in the same step: the first one starts an
+        episode of one, the second a moment later an episode of both, where it holds while the
+        first moves. Without the merge the first one's episode has no holder, so it aims
+        straight at its slot through the peer that holds for it, and the turn is wasted."""
+        members = set(self._order)
+        for v in sorted(v for v, h in self._hist.items() if v not in members):
+            if v in pos and self._stalled(self._hist[v], t_s):
+                near = any(
+                    np.linalg.norm(pos[v] - pos[m]) <= self.d_min for m in self._order if m in pos
+                )
+                if near:
+                    self._order = self._order + (v,)
+                    members.add(v)
+                    self._turn_holders = None  # the mover's blockers are judged anew
 
     def _end_episode(self, t_s: float) -> None:
         self._order = ()

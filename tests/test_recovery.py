@@ -86,3 +86,23 @@ def test_detour_round_an_obstacle():
     rec = make(1, {1: [14.0, 0.0]}, obstacles=obs)
     wp = rec.waypoint(np.array([0.0, 0.0]), np.array([14.0, 0.0]), [])
     assert wp is not None and abs(wp[1]) >= 2.0 - 1e-9 and wp[0] <= 4.0 + 1e-9
+
+
+def test_a_peer_stuck_after_the_episode_began_joins_it_as_a_holder():
+    # Head-on: vehicle 1 stalls first (vehicle 2 was still creeping), so its episode starts
+    # with itself alone; once vehicle 2 stalls too it must become a holder in 1's episode, so
+    # that 1 gets a detour round it instead of aiming straight through it.
+    slots = {1: [14.0, 0.0], 2: [0.0, 0.0]}
+    rec = make(1, slots)
+    p1 = np.array([4.3, 0.0])
+    for k in range(18):
+        t = 0.2 * k
+        # vehicle 2 creeps towards its slot until t = 1.0 s, then stops at x = 9.5
+        p2 = np.array([max(9.5, 10.5 - 0.2 * k), 0.0])
+        d = rec.update(t, p1, {2: p2})
+        if k == 11:  # t = 2.2 s: only vehicle 1 is stuck so far, its own turn runs
+            assert rec.order == (1,) and d.kind is Directive.MOVE
+    # t = 3.4 s: vehicle 2 is stuck too, while 1's first turn still runs
+    assert rec.episodes == 1 and rec.order == (1, 2)
+    assert d.kind is Directive.MOVE and d.holders == (2,)
+    assert d.waypoint_m is not None and abs(d.waypoint_m[1]) > 4.5  # round 2's zone
