@@ -1,0 +1,102 @@
+"""The paper scenario (configs/paper_six_uav.toml) through ``formation launch``: the SITL, the
+team radio hub and six companion processes on 127.0.0.1, MAVLink all the way (issue 6).
+
+Everything asserted is computed from the tlogs by the launch summary (positions from the
+autopilots' LOCAL_POSITION_NED) or read from them directly; nothing comes from the controller's
+own account of itself.
+
+Flown for 40 s instead of the preset's 80 s to keep CI short: ``formation sim`` reaches formation
+at 21.2 s, and launch did at 21.6 s in the runs measured for issue 6, so 40 s leaves room for
+the 2 s hold and a slower run, while a launch that falls back into the dead-lock recoveries
+(the state of issue 6: no formation in 80 s) fails.
+"""
+
+from __future__ import annotations
+
+import random
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import DEFAULT_CONFIG, load_scenario
+from mavlink_bridge.tlog import read_tlog
+
+DURATION_S = 40.0
+
+
+def _free_base(count: int) -> int:
+    for _ in range(200):
+        base = random.randrange(20000, 50000, 10)
+        socks = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port range")
+
+
+def _peer_state_ages(tlog: Path, vid: int) -> np.ndarray:
+    """At each of ``vid``'s step records: how much older than the step's state time the newest
+    state received from each peer is [s] (UTM_GLOBAL_POSITION ``time`` vs the record's
+    ``time_usec``)."""
+    last: dict[int, float] = {}
+    ages = []
+    for rec in read_tlog(tlog, types=["UTM_GLOBAL_POSITION", "DEBUG_FLOAT_ARRAY"]):
+        m = rec.msg
+        if m.get_type() == "UTM_GLOBAL_POSITION":
+            if m.get_srcSystem() != vid:
+                last[m.get_srcSystem()] = m.time * 1e-6
+        elif last:
+            ages.extend(m.time_usec * 1e-6 - t for t in last.values())
+    return np.array(ages)
+
+
+@pytest.mark.sitl
+@pytest.mark.slow
+def test_paper_scenario_through_launch_reaches_formation_without_collision(tmp_path):
+    from tools.launch import launch
+
+    scenario = load_scenario(DEFAULT_CONFIG)
+    ids = [v.id for v in scenario.vehicles]
+    res = launch(
+        DEFAULT_CONFIG,
+        tmp_path,
+        speedup=1.0,
+        duration_s=DURATION_S,
+        base_port=_free_base(len(ids)),
+        team_port=_free_base(len(ids)),
+        run_up_s=3.0,
+    )
+    s = res.summary
+    print(
+        f"paper launch: formation {s['time_to_formation_s']} s, emergencies "
+        f"{s['emergency_events']}, min separation {s['min_separation_m']:.2f} m, "
+        f"recovery holds {s['recovery_hold_steps']}"
+    )
+    assert res.exit_codes == {vid: 0 for vid in ids}
+    assert s["steps"] == round(DURATION_S / scenario.model.period_s)
+    assert s["launch"]["missed_steps"] <= 3
+    assert s["collisions"] == 0 and s["obstacle_intrusions"] == 0
+    assert s["min_separation_m"] > scenario.protection.collision_distance_m
+    assert s["time_to_formation_s"] is not None
+    # and still in formation at the end (from the autopilots' positions, not the summary)
+    tol = scenario.sim.formation_tolerance_m
+    for j, vid in enumerate(ids):
+        rows = (tmp_path / f"vehicle_{vid}.csv").read_text().splitlines()[1:]
+        t, north, east = (float(x) for x in rows[-1].split(",")[:3])
+        goal = scenario.formation.reference_at(t)[:2] + scenario.formation.slots_m[j, :2]
+        assert np.linalg.norm(np.array([north, east]) - goal) <= tol, (vid, t)
+    # the cause of issue 6 stays fixed: each step plans from its peers' states at the step's
+    # own instant (they were one period old, dead-reckoned, before)
+    ages = np.concatenate([_peer_state_ages(tmp_path / f"vehicle_{v}.tlog", v) for v in ids])
+    assert ages.size > 1000
+    assert float(np.median(ages)) < 0.01, np.percentile(ages, [50, 90])
