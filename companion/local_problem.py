@@ -18,7 +18,9 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
   ``|v_k| <= v_er`` and the Xi_v rows are switched off; the input box stays nominal.
 * Xi_v (16c) for i and (16d) for nominal neighbours: rows ``H v_k <= h``, k = 0..N, tightened to
   ``(1 - xi_v_plan_margin) h`` for the planned k >= 1 (a margin against lag and delay; k = 0 is a
-  check of the measured speed, as the paper writes ``k >= 0``).
+  check of the measured speed, as the paper writes ``k >= 0``). A box Xi_v (every row of H on
+  one axis: the per-axis design of ``sets.py``) is the same set as column bounds on the planned
+  velocities plus a check of the measured one, and is written that way (no rows).
 * A neighbour in emergency (logic state 1, the ELSE branch of (16)) is predicted by the emergency
   controller ``u = -K (x - r_e)`` (4): its states and inputs are rolled out with ``A - B K`` and
   fixed through ``lb = ub``; its (16d) rows and obstacle rows are switched off.
@@ -45,7 +47,9 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
   impossible: ``b_s`` fixed to 0 and its row switched off; if some side has ``L_s >= c`` the
   pair/step is guaranteed: one such side (the right-of-way one if possible) is fixed to 1, the
   others to 0, ``eps`` to 0, the rows switched off. Only the rest are free binaries.
-* Costs (1-norms through auxiliaries ``t >= +-(e)``): formation flying
+* Costs (1-norms through auxiliaries ``t >= +-(e)``; the inputs themselves are split
+  ``u = u+ - u-``, both >= 0 and weighted, so that the input effort needs no row): formation
+  flying
   ``w_ff |p_k^v - (r_k + s_v)|_1`` k = 1..N-1 for every vehicle; joining (terminal)
   ``w_terminal |p_N^v - (r_N + s_v)|_1``; formation keeping
   ``w_fk |(p_k^i - p_k^j) - (s_i - s_j)|_1`` k = 1..N for each neighbour j; optional velocity
@@ -59,13 +63,23 @@ Formulation (the only place where each constraint family lives is :class:`_Struc
   otherwise the side that separates them now. Each non-preferred binary of the pair costs
   ``w_right_of_way`` per step, so i's prediction of j agrees with j's own plan more often.
 
-Solving (``LocalProblem.solve``): bounds, row bounds, binary costs and the big-M coefficients of
-the free binaries are changed in batches (``changeColsBounds``, ``changeRowsBounds``,
-``changeColsCost``, one ``changeCoeff`` per free binary); fixed binaries are declared continuous
-(``changeColsIntegrality``). Then
+Solving (``LocalProblem.solve``): an instance whose binaries are all fixed by pruning is a pure
+LP, solved on the structure's model after changing bounds, row bounds, costs and big-M
+coefficients in batches (``changeColsBounds``, ``changeRowsBounds``, ``changeColsCost``,
+``changeCoeff``), hot-started from the previous step. An instance with free binaries goes to a
+second HiGHS object that holds only its *reduced LP* (our own exact presolve): columns fixed by
+their bounds (x_0, emergency neighbours, pruned binaries, eps of guaranteed pairs) are
+substituted into the row bounds, rows left without a free column are checked and dropped
+(median 364 columns x 345 rows of the 742 x 770 structure on the benchmark instances; HiGHS's
+run overhead and iteration cost both grow with the model, about 0.3 us per row + column for a
+re-solve). When the kept columns and rows are those of the model HiGHS holds (84 % of the steps
+in the paper scenario) the reduced model is updated in place, so HiGHS keeps its basis;
+otherwise it is rebuilt and started from the previous basis mapped onto the new columns and
+rows. This departs from "one model per structure, changed by bounds only" on purpose: it is
+what HiGHS's own presolve would do, without losing the simplex hot start. Then
 
 1. the LP relaxation (every column continuous): infeasible => P_i(t) is infeasible; else a valid
-   lower bound;
+   lower bound, and the answer if its free binaries are integral;
 2. rounding: each free disjunction takes its largest side; the LP with those sides fixed is a
    feasible point; if it is within ``mip_rel_gap`` of the bound it is optimal: done;
 3. otherwise a depth-first branch and bound on the disjunctions (children = the sides of the
@@ -92,8 +106,27 @@ variant (cumulative)                                                   p50    p9
 5 + HiGHS primal heuristics off (RINS, RENS, FJ, shifting, ...)          16.7   67.2   91
 6 + LP bound and rounding before the MIP                                  6.5   80.6  116
 7 + own disjunctive branch and bound, depth-first, LP presolve            6.1   57.9   76
-8 + best-first after the first incumbent, LPs hot-started (default)       2.5   32.4   48
+8 + best-first after the first incumbent, LPs hot-started                2.5   32.4   48
 =====================================================================  =====  =====  =====
+
+Second series (this session's changes, one run, 200 instances, min of 3 solves, load about 2; the
+previous module as row 8 on the same instances):
+
+=====================================================================  =====  =====  =====
+variant (cumulative)                                                   p50    p95    max
+=====================================================================  =====  =====  =====
+8 the formulation above, one model per structure, root LP presolved     5.14  30.67   71
+9 + split inputs (no |u| rows), box Xi_v as bounds (1022 -> 770 rows)  3.30  22.06   51
+10 + reduced LP per instance, updated in place when its sets repeat     3.45  14.43   37
+11 + previous basis mapped onto a rebuilt reduced LP (default)          3.00  13.86   36
+=====================================================================  =====  =====  =====
+
+Rows 10 and 11 differ little here because the benchmark's instances come in random order; in
+flight (``formation sim`` of the paper scenario, run after it) the realtime factor went 9.7x
+(row 9) -> 11.2x (10) -> 12.0x (11). Also measured and not kept: the 1-norms of the costs in
+split form as well (one equality row per term instead of two): 10 % faster, but a different
+choice among equal optima sent the emergency variant of the paper scenario into a recovery
+cycle (vehicle 5 infeasible for 50 s next to a holder): see the issue report.
 
 Earlier runs on other instance sets from the same scenario gave the same ordering (e.g. 30.8/155
 -> 15.2/96 -> 16.5/98 -> 14.1/98 -> 11.0/43 -> 3.3/50 -> 2.4/23 ms p50/p95 for 1..7). Also
@@ -540,7 +573,10 @@ class _Structure:
             return idx
 
         self.X = cols((nv, N + 1, nx))
-        self.U = cols((nv, N, nu))
+        # inputs split u = u+ - u- (both >= 0, each costing w_input): the 1-norm of the input
+        # effort without auxiliary rows (a quarter of the reduced LP's rows, measured)
+        self.UP = cols((nv, N, nu), c=p.w_input)
+        self.UM = cols((nv, N, nu), c=p.w_input)
         self.pairs = [(0, j) for j in range(1, nv)] + [
             (q, r) for q in range(1, nv) for r in range(q + 1, nv)
         ]
@@ -578,7 +614,8 @@ class _Structure:
                             put(row, self.X[v, k, c], -A[r, c])
                     for c in range(nu):
                         if B[r, c] != 0.0:
-                            put(row, self.U[v, k, c], -B[r, c])
+                            put(row, self.UP[v, k, c], -B[r, c])
+                            put(row, self.UM[v, k, c], B[r, c])
         # (16c)(16d) Xi_v: H v_k <= h, k = 0..N. A box Xi_v (every row of H on one axis, the
         # per-axis design of sets.py) is column bounds instead: a third fewer LP rows.
         H = p.xi_v_H
@@ -595,7 +632,7 @@ class _Structure:
         # 1-norm terms: t >= lin - target, t >= target - lin:
         #   row_plus:  t - lin >= -target ;  row_minus: t + lin >= target
         abs_terms: list[tuple[list[tuple[int, float]], float]] = []  # (lin, weight)
-        self.abs_kind: list[tuple] = []  # ('ff'|'fk'|'vel'|'u', ...) to compute targets
+        self.abs_kind: list[tuple] = []  # ('ff'|'fk'|'vel', ...) to compute targets
 
         def add_abs(lin: list[tuple[int, float]], w: float, kind: tuple) -> None:
             abs_terms.append((lin, w))
@@ -618,11 +655,6 @@ class _Structure:
                 for k in range(1, N + 1):
                     for a in range(n):
                         add_abs([(self.X[v, k, n + a], 1.0)], p.w_velocity_tracking, ("vel", a))
-        if p.w_input > 0:
-            for v in range(nv):
-                for k in range(N):
-                    for a in range(nu):
-                        add_abs([(self.U[v, k, a], 1.0)], p.w_input, ("u",))
         nabs = len(abs_terms)
         self.T = cols((nabs,))
         for t_i, (_, w) in enumerate(abs_terms):
@@ -748,8 +780,9 @@ def _templates(
     col_ub = np.full(st.ncol, _INF)
     row_lb = np.full(st.nrow, -_INF)
     row_ub = np.full(st.nrow, _INF)
-    col_lb[st.U] = -p.a_nominal_m_s2
-    col_ub[st.U] = p.a_nominal_m_s2
+    for u in (st.UP, st.UM):
+        col_lb[u] = 0.0
+        col_ub[u] = p.a_nominal_m_s2
     lo_v, hi_v = -vbox, vbox
     if not relax and st.xi_box is not None:
         keep = 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
@@ -791,8 +824,8 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         em_states[int(v)] = (xs, us)
         col_lb[st.X[v]] = xs
         col_ub[st.X[v]] = xs
-        col_lb[st.U[v]] = us
-        col_ub[st.U[v]] = us
+        col_lb[st.UP[v]] = col_ub[st.UP[v]] = np.maximum(us, 0.0)
+        col_lb[st.UM[v]] = col_ub[st.UM[v]] = np.maximum(-us, 0.0)
         traj_lo[v] = xs[:, :n]
         traj_hi[v] = xs[:, :n]
     # Xi_v (16c)(16d) for nominal vehicles, unless relaxed (V-A); a box Xi_v is in the
@@ -1073,6 +1106,8 @@ class LocalProblem:
         self._xf = np.zeros(self.st.ncol)  # values of the columns not in the model
         self._init_matrix()
         self._kr: np.ndarray | None = None  # rows of the reduced model (None: not built yet)
+        self.n_reduced_builds = 0  # reduced LPs passed to HiGHS (tests, benchmarks)
+        self.n_reduced_updates = 0  # ... and updated in place instead
         self._pos_r: np.ndarray | None = None
         # two HiGHS objects: the structure's model, updated in place (pure LPs, hot-started from
         # the previous step), and the reduced model of an instance with free binaries
@@ -1184,10 +1219,8 @@ class LocalProblem:
         Columns fixed by their bounds (x_0, emergency neighbours, pruned binaries, eps of
         guaranteed pairs) are substituted into the row bounds; rows left with no free column
         (switched-off side rows, finished disjunctions, the rollout of an emergency neighbour)
-        are dropped after checking them. Measured on the benchmark instances: 364 x 464 of the
-        742 x 890 structure, and about half the time per hot-started LP (the per-run overhead and
-        the per-iteration cost of HiGHS both grow with the model size). Returns False when a
-        dropped row is violated: the instance is infeasible.
+        are dropped after checking them (see the module docstring for sizes and gains).
+        Returns False when a dropped row is violated: the instance is infeasible.
         """
         st = self.st
         vals = self._A.data.copy()
@@ -1225,6 +1258,7 @@ class LocalProblem:
                 h.changeColsCost(len(ch), ch, cost[ch])
                 self._red_cost = cost
             h.changeObjectiveOffset(offset)
+            self.n_reduced_updates += 1
             mr = self._pos_r[data.coeff_rows].tolist()
             mc = self._pos[data.coeff_cols].tolist()
             for r, c, v in zip(mr, mc, data.coeff_vals.tolist(), strict=True):
@@ -1232,6 +1266,7 @@ class LocalProblem:
             self._xf = xf
             return True
         memory = self._read_basis() if self._kr is not None else None
+        self.n_reduced_builds += 1
         pos_c = np.full(st.ncol, -1, dtype=np.int32)
         pos_c[kc] = np.arange(len(kc), dtype=np.int32)
         pos_r = np.full(st.nrow, -1, dtype=np.int32)
@@ -1681,7 +1716,7 @@ class LocalProblem:
         if x is None or status not in (SolveStatus.OPTIMAL, SolveStatus.FEASIBLE):
             return LocalResult(status, stats)
         X = x[st.X]
-        U = x[st.U]
+        U = x[st.UP] - x[st.UM]
         for v, (xs, us) in data.em_states.items():  # exact values of the fixed rollouts
             X[v], U[v] = xs, us
         return LocalResult(

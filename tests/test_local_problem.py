@@ -465,3 +465,55 @@ def test_warm_start_with_every_binary_pruned_never_times_out_later():
     statuses = [prob.solve(inp, warm_start=first).status for _ in range(300)]
     assert prob.h.getRunTime() > 0.01  # the accumulated clock is past the limit
     assert all(st is SolveStatus.OPTIMAL for st in statuses), statuses[-5:]
+
+
+def test_reduced_lp_agrees_with_the_structure_model():
+    """The reduced LP (own presolve, in-place updates, mapped bases) changes no answer."""
+    insts = paper_instances(30, seed=5, duration_s=20.0)
+    reduced = LocalProblem(PARAMS, 2, 2)
+    full = LocalProblem(dataclasses.replace(PARAMS, reduced_lp=False), 2, 2)
+    n_feasible = 0
+    for inp in insts:
+        ref = full.solve(inp)
+        for _ in range(2):  # the second solve of the same instance reuses the reduced model
+            res = reduced.solve(inp)
+            assert res.status is ref.status
+            if ref.feasible:
+                assert res.objective == pytest.approx(ref.objective, rel=1e-7, abs=1e-7)
+                assert np.max(np.abs(res.u0)) <= PARAMS.a_nominal_m_s2 + 1e-9
+        n_feasible += ref.feasible
+    assert n_feasible >= 20
+    assert reduced.n_reduced_builds >= 10 and reduced.n_reduced_updates >= 10
+
+
+def test_polytope_xi_v_rows_cross_check():
+    """A Xi_v that is not a box (an octagon) keeps its rows; the measured speed is checked by
+    them (a dropped row of fixed columns in the reduced LP): same verdicts as the reference."""
+    c = 1.2
+    H = np.array([[1, 0], [0, 1], [-1, 0], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], float)
+    h = np.array([c, c, c, c, 1.5 * c, 1.5 * c, 1.5 * c, 1.5 * c])
+    params = dataclasses.replace(PARAMS, xi_v_H=H, xi_v_h=h)
+    prob = LocalProblem(params, 1, 1)
+    assert prob.st.R_xi.shape[-1] == 8
+    rng = np.random.default_rng(8)
+    statuses = []
+    for i in range(16):
+        v0 = rng.uniform(-1.1, 1.1, 2)
+        if i % 4 == 0:
+            v0 = np.array([1.0, 1.0])  # inside the box, outside the octagon's corner cut
+        x_nb = np.hstack([rng.uniform(-8, 8, 2), rng.uniform(-0.5, 0.5, 2)])
+        inp = make_input(
+            np.hstack([[0.0, 0.0], v0]),
+            [x_nb],
+            slot_self=rng.uniform(-5, 5, 2),
+            obstacles=[[[3.0, -6.0], [5.0, -4.0]]],
+        )
+        res = prob.solve(inp)
+        status, obj, _ = solve_reference(params, inp)
+        assert res.status is status, i
+        if res.feasible:
+            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6)
+            v = res.states_self[:, 2:]
+            assert np.all(v @ H.T <= h + 1e-6)
+        statuses.append(status)
+    assert SolveStatus.INFEASIBLE in statuses and SolveStatus.OPTIMAL in statuses
