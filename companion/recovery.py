@@ -149,11 +149,16 @@ class DeadlockRecovery:
         """No progress of ``progress_m`` over the last window (needs a full window)."""
         if not h or t_s - h[0][0] < self.cfg.window_s - 1e-9:
             return False
-        old = [e for (tt, e) in h if tt <= t_s - self.cfg.window_s + 1e-9]
-        if not old:
+        cut = t_s - self.cfg.window_s + 1e-9
+        old = None
+        for tt, e in h:  # time-ordered: the entries before the cut are at the left
+            if tt > cut:
+                break
+            old = e
+        if old is None:
             return False
         now = h[-1][1]
-        return now > self.cfg.stuck_error_m and old[-1] - now < self.cfg.progress_m
+        return now > self.cfg.stuck_error_m and old - now < self.cfg.progress_m
 
     def _cluster(self, stuck: set[int], pos: Mapping[int, np.ndarray]) -> list[int]:
         todo, seen = [self.own_id], {self.own_id}
@@ -325,8 +330,16 @@ class DeadlockRecovery:
         """
         pos = {self.own_id: np.asarray(own_pos_m, float)}
         pos.update({k: np.asarray(v, float) for k, v in peer_pos_m.items() if k in self.slots})
-        for vid, p in pos.items():
-            self._record(vid, t_s, float(np.linalg.norm(p - self.goal(vid, t_s))))
+        ids = list(pos)
+        # every slot error in one array operation (the team can be large)
+        err = np.linalg.norm(
+            np.array([pos[v] for v in ids])
+            - (self.r0 + self.rv * t_s)
+            - np.array([self.slots[v] for v in ids]),
+            axis=1,
+        )
+        for vid, e in zip(ids, err.tolist(), strict=True):
+            self._record(vid, t_s, e)
         for vid in list(self._hist):
             if vid not in pos:  # not heard of this step: its history is no longer continuous
                 del self._hist[vid]

@@ -265,7 +265,13 @@ class VehicleScheme:
 
     def _fresh(self, peers: Sequence[PeerInfo]) -> list[PeerInfo]:
         """The other vehicles with a usable, fresh state (neighbour candidates)."""
-        return [p for p in peers if p.id != self.id and not p.stale and np.all(np.isfinite(p.x))]
+        if not peers:
+            return []
+        # one array test for all peers (PeerInfo.x is (2 n_axes,) by contract)
+        finite = np.isfinite(np.array([p.x for p in peers], dtype=float)).all(axis=1)
+        return [
+            p for p, ok in zip(peers, finite, strict=True) if ok and p.id != self.id and not p.stale
+        ]
 
     def local_input(
         self,
@@ -350,12 +356,18 @@ class VehicleScheme:
             X = np.array([p.x for p in peers], dtype=float).reshape(len(peers), -1)
             with np.errstate(invalid="ignore"):
                 near = np.linalg.norm(X[:, :n] - x[:n], axis=1) <= self.scenario.rhc.d_min_m
-            peers = [
-                replace(p, x=np.concatenate([p.x[:n], self.project_velocity(p.x[n:])]))
-                if near[j] and not p.emergency
-                else p
-                for j, p in enumerate(peers)
-            ]
+                H, h = self.design.xi_v.H, self.design.xi_v.h
+                # vectorised test of project_velocity's condition; only those peers are copied
+                ratio = np.max((X[:, n:] @ H.T) / h, axis=1) if h.size else np.zeros(len(X))
+            nominal = np.array([not p.emergency for p in peers])
+            touch = near & nominal & (ratio > 1.0) & (ratio <= 1.0 + self.xi_v_tolerance)
+            if touch.any():
+                peers = [
+                    replace(p, x=np.concatenate([p.x[:n], self.project_velocity(p.x[n:])]))
+                    if touch[j]
+                    else p
+                    for j, p in enumerate(peers)
+                ]
 
         # dead-lock recovery (Section IV): may make this vehicle hold, or move it round the others
         directive = None
