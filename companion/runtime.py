@@ -1,11 +1,13 @@
 """The companion loop: clock, MAVLink bridge, scheme (DESIGN sections 4, 6, 7).
 
-One companion per vehicle. Every control period it reads its own state from the autopilot
-(LOCAL_NED converted to the team frame through the autopilot's GPS_GLOBAL_ORIGIN/HOME and the
-config's team frame), updates the peer table from the team link, runs one step of the scheme
-(:class:`companion.scheme.VehicleScheme`), sends the setpoint (acceleration only, mask 3135, with
-its own altitude hold for planar plans) and broadcasts its state (UTM_GLOBAL_POSITION every
-period, HEARTBEAT at 1 Hz; sysid = vehicle id, compid 191).
+One companion per vehicle. Every control period, for a state time s_k = t0 + k Ts and starting
+``lead_s`` before it, it predicts its own state to s_k from the autopilot's (LOCAL_NED converted
+to the team frame through the autopilot's GPS_GLOBAL_ORIGIN/HOME and the config's team frame),
+broadcasts it (UTM_GLOBAL_POSITION every period, HEARTBEAT at 1 Hz; sysid = vehicle id, compid
+191), waits briefly for the peers' states at s_k, runs one step of the scheme
+(:class:`companion.scheme.VehicleScheme`) and sends the setpoint at s_k (acceleration only, mask
+3135, with its own altitude hold for planar plans): the team plans from one instant's states, as
+the scheme assumes (:class:`RuntimeOptions`, ``lead_s``).
 
 Time is injected (:class:`Clock`): :class:`MonotonicClock` on hardware, :class:`ScaledClock` for a
 SITL run faster than real time, :class:`ManualClock` for a re-run from a tlog. ``now()`` is the
