@@ -24,6 +24,13 @@ from companion.config import DEFAULT_CONFIG, load_scenario
 from mavlink_bridge.tlog import read_tlog
 
 DURATION_S = 40.0
+# launch vs ``formation sim`` (same plant, ideal radio), max position difference over all six
+# vehicles. Measured on 7 launch runs after the fix of issue 6 (2026-12-13): 0.31-0.99 m over
+# the first 8 s and 0.34-2.12 m over 40 s; before it, 9.1 m and 33 m. The difference comes from
+# one-step emergencies: the peer messages carry positions to about 1 cm, and vehicle 2's margin
+# to the west tower in the first steps is 5-12 mm.
+MATCH_8S_M = 1.5
+MATCH_40S_M = 3.0
 
 
 def _free_base(count: int) -> int:
@@ -95,6 +102,20 @@ def test_paper_scenario_through_launch_reaches_formation_without_collision(tmp_p
         t, north, east = (float(x) for x in rows[-1].split(",")[:3])
         goal = scenario.formation.reference_at(t)[:2] + scenario.formation.slots_m[j, :2]
         assert np.linalg.norm(np.array([north, east]) - goal) <= tol, (vid, t)
+    # the trajectories match the in-process simulation within the stated tolerances
+    from companion.team import run_team
+
+    sim = run_team(scenario, duration_s=DURATION_S)
+    devs = []
+    for j, vid in enumerate(ids):
+        rows = (tmp_path / f"vehicle_{vid}.csv").read_text().splitlines()[1:]
+        p = np.array([[float(x) for x in ln.split(",")[1:3]] for ln in rows])
+        n = min(len(p), sim.pos_m.shape[0])
+        devs.append(np.linalg.norm(p[:n] - sim.pos_m[:n, j, :2], axis=1))
+    first = max(float(d[:40].max()) for d in devs)
+    whole = max(float(d.max()) for d in devs)
+    print(f"paper launch vs sim: first 8 s {first:.2f} m, {DURATION_S:.0f} s {whole:.2f} m")
+    assert first <= MATCH_8S_M and whole <= MATCH_40S_M, (first, whole)
     # the cause of issue 6 stays fixed: each step plans from its peers' states at the step's
     # own instant (they were one period old, dead-reckoned, before)
     ages = np.concatenate([_peer_state_ages(tmp_path / f"vehicle_{v}.tlog", v) for v in ids])
