@@ -20,7 +20,7 @@ def bench_sim(quick: bool = False) -> dict:
 
     s = load_scenario(DEFAULT_CONFIG)
     design = design_sets(s)
-    duration = 20.0 if quick else s.sim.duration_s
+    duration = s.sim.duration_s  # the whole flight even with --quick: about 6 s of wall time
     t0 = time.perf_counter()
     run = run_team(s, design=design, duration_s=duration)
     wall = time.perf_counter() - t0
