@@ -558,6 +558,7 @@ class _Structure:
         nx, nu = 2 * n, n
         nv = n_nb + 1
         self.n, self.N, self.nv, self.n_nb, self.n_obs = n, N, nv, n_nb, n_obs
+        self.templates: dict[bool, tuple] = {}  # per relax flag: constant bounds (_templates)
         ns = 2 * n
         self.ns = ns
         cost: list[float] = []
@@ -772,7 +773,7 @@ def _templates(
     """Column and row bounds that are the same in every instance (cached on the structure):
     the nominal boxes (2) with a box Xi_v for k >= 1, binaries and eps in [0, 1], dynamics
     rows = 0; everything else free."""
-    cache = st.__dict__.setdefault("_templates", {})
+    cache = st.templates
     if relax in cache:
         return cache[relax]
     n = st.n
@@ -1366,10 +1367,9 @@ class LocalProblem:
                 f"({d['x_neighbours'].shape[0]}, {d['obstacles'].shape[0]})"
             )
         data = build_data(st, p, d, bool(inp.relax_xi_v))
-        if data.x0_outside_xi:
-            self.n_solves += 1
-            return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, 0.0)
         try:
+            if data.x0_outside_xi:
+                return self._make(SolveStatus.INFEASIBLE, data, None, math.inf, math.inf, 0, 0.0)
             if not self.reduced or data.n_free == 0:
                 self._load_full(data)  # a pure LP: hot-started from the previous one
             elif not self._load_reduced(data):

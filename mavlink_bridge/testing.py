@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import random
 import socket
 
 from .connection import Link, open_connection
 
-__all__ = ["free_udp_port", "link_pair"]
+__all__ = ["free_udp_port", "free_port_range", "link_pair"]
 
 
 def free_udp_port() -> int:
@@ -14,6 +15,26 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def free_port_range(count: int, stride: int = 1) -> int:
+    """A base port b such that the UDP ports b + stride * k (k < count) on 127.0.0.1 were all
+    free a moment ago (for a SITL world or a team link that take consecutive ports)."""
+    for _ in range(200):
+        base = random.randrange(20000, 50000, 10)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + stride * k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no free range of {count} UDP ports (stride {stride}) on 127.0.0.1")
 
 
 def link_pair(

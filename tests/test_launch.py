@@ -6,7 +6,6 @@ marked slow."""
 from __future__ import annotations
 
 import json
-import random
 import socket
 import subprocess
 import sys
@@ -17,28 +16,11 @@ import numpy as np
 import pytest
 
 from companion.config import load_scenario
+from mavlink_bridge.testing import free_port_range
 from mavlink_bridge.tlog import read_tlog
 
 REPO = Path(__file__).resolve().parents[1]
 THREE = REPO / "configs" / "launch_three.toml"
-
-
-def _free_base(count: int) -> int:
-    for _ in range(200):
-        base = random.randrange(20000, 50000, 10)
-        socks = []
-        try:
-            for k in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +33,8 @@ def launched(tmp_path_factory):
         out,
         speedup=2.0,
         duration_s=10.0,
-        base_port=_free_base(3),
-        team_port=_free_base(3),
+        base_port=free_port_range(3),
+        team_port=free_port_range(3),
         run_up_s=3.0,
     )
     return res
@@ -140,7 +122,7 @@ def test_replay_reemits_every_record_with_its_timing(launched):
     tlog = launched.out / "vehicle_3.tlog"
     recs = list(read_tlog(tlog, types=["HEARTBEAT"]))
     span = recs[-1].timestamp_s - recs[0].timestamp_s
-    port = _free_base(1)
+    port = free_port_range(1)
     rx = open_connection(f"udpin:127.0.0.1:{port}", source_system=250)
     got = []
 
@@ -170,15 +152,15 @@ def test_launch_names_the_vehicle_that_does_not_come_up(tmp_path):
     """Vehicle 3's companion points at a port where no autopilot talks: a clear error."""
     from tools.launch import LaunchError, launch
 
-    dead = _free_base(1)
+    dead = free_port_range(1)
     with pytest.raises(LaunchError, match=r"vehicle\(s\) not ready .*3 \(connecting\)"):
         launch(
             THREE,
             tmp_path,
             speedup=2.0,
             duration_s=2.0,
-            base_port=_free_base(3),
-            team_port=_free_base(3),
+            base_port=free_port_range(3),
+            team_port=free_port_range(3),
             ready_timeout_s=8.0,
             extra_companion_args={3: ["--autopilot", f"udpin:127.0.0.1:{dead}"]},
         )
@@ -195,10 +177,10 @@ def test_ctrl_c_stops_every_child_and_still_writes_the_run_dir(tmp_path):
     import time
 
     out = tmp_path / "run"
-    team_port = _free_base(3)
+    team_port = free_port_range(3)
     p = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "launch", str(THREE), "--out", str(out),
-         "--speedup", "2", "--duration", "60", "--base-port", str(_free_base(3)),
+         "--speedup", "2", "--duration", "60", "--base-port", str(free_port_range(3)),
          "--team-port", str(team_port)],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         start_new_session=True,
@@ -242,8 +224,8 @@ def test_launch_matches_sim_with_an_ideal_radio(tmp_path):
     from companion.team import run_team, summarize
     from tools.launch import launch
 
-    res = launch(THREE, tmp_path, speedup=1.0, duration_s=20.0, base_port=_free_base(3),
-                 team_port=_free_base(3))  # fmt: skip
+    res = launch(THREE, tmp_path, speedup=1.0, duration_s=20.0, base_port=free_port_range(3),
+                 team_port=free_port_range(3))  # fmt: skip
     sim = run_team(load_scenario(THREE), duration_s=20.0)
     devs = []
     for k, vid in enumerate((1, 2, 3)):

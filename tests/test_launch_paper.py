@@ -13,14 +13,13 @@ the 2 s hold and a slower run, while a launch that falls back into the dead-lock
 
 from __future__ import annotations
 
-import random
-import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from companion.config import DEFAULT_CONFIG, load_scenario
+from mavlink_bridge.testing import free_port_range
 from mavlink_bridge.tlog import read_tlog
 
 DURATION_S = 40.0
@@ -31,24 +30,6 @@ DURATION_S = 40.0
 # to the west tower in the first steps is 5-12 mm.
 MATCH_8S_M = 1.5
 MATCH_40S_M = 3.0
-
-
-def _free_base(count: int) -> int:
-    for _ in range(200):
-        base = random.randrange(20000, 50000, 10)
-        socks = []
-        try:
-            for k in range(count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
 
 
 def _peer_state_ages(tlog: Path, vid: int) -> np.ndarray:
@@ -79,8 +60,8 @@ def test_paper_scenario_through_launch_reaches_formation_without_collision(tmp_p
         tmp_path,
         speedup=1.0,
         duration_s=DURATION_S,
-        base_port=_free_base(len(ids)),
-        team_port=_free_base(len(ids)),
+        base_port=free_port_range(len(ids)),
+        team_port=free_port_range(len(ids)),
         run_up_s=3.0,
     )
     s = res.summary

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import signal
 import socket
 import struct
@@ -29,6 +28,7 @@ from companion.config import load_scenario
 from mavlink_bridge.connection import mavlink, open_connection
 from mavlink_bridge.peers import encode_utm_global_position
 from mavlink_bridge.signing import generate_key_file
+from mavlink_bridge.testing import free_port_range
 from mavlink_bridge.tlog import read_tlog
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,29 +36,6 @@ CONFIG = str(REPO / "configs" / "launch_three.toml")
 SPEEDUP = 2.0
 
 pytestmark = pytest.mark.sitl
-
-
-def _ports_free(ports: list[int]) -> bool:
-    socks = []
-    try:
-        for p in ports:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            socks.append(s)
-            s.bind(("127.0.0.1", p))
-        return True
-    except OSError:
-        return False
-    finally:
-        for s in socks:
-            s.close()
-
-
-def free_base(count: int, stride: int = 1) -> int:
-    for _ in range(200):
-        base = random.randrange(20000, 50000, 10)
-        if _ports_free([base + stride * k for k in range(count)]):
-            return base
-    raise RuntimeError("no free port range")
 
 
 def walk_tlog(path: Path) -> tuple[int, int]:
@@ -104,8 +81,8 @@ class Team:
         self.scenario = load_scenario(CONFIG)
         self.ids = ids
         stride = 1 if flavour == "px4" else 10
-        base = free_base(len(ids), stride)
-        tbase = free_base(len(ids) + 1)
+        base = free_port_range(len(ids), stride)
+        tbase = free_port_range(len(ids) + 1)
         self.world = World(
             self.scenario,
             flavour,
@@ -505,7 +482,7 @@ def test_check_mode_reports_without_arming(team_factory, tmp_path):
     from sitl.world import World
 
     scenario = load_scenario(CONFIG)
-    base = free_base(1)
+    base = free_port_range(1)
     world = World(scenario, "px4", base_port=base, n_vehicles=1)
     stop = threading.Event()
     th = threading.Thread(target=world.run, kwargs={"speedup": 1.0, "stop": stop}, daemon=True)
@@ -525,7 +502,7 @@ def test_check_mode_reports_without_arming(team_factory, tmp_path):
         stop.set()
         th.join(5)
         world.close()
-    dead = free_base(1)
+    dead = free_port_range(1)
     r = subprocess.run(
         [sys.executable, "-m", "tools.cli", "companion", CONFIG, "--vehicle", "1", "--check",
          "--check-timeout", "1", "--autopilot", f"udpin:127.0.0.1:{dead}"],

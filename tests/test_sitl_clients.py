@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import re
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -30,6 +28,7 @@ import pytest  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from companion.model import double_integrator_with_lag  # noqa: E402
+from mavlink_bridge.testing import free_port_range  # noqa: E402
 from sitl.world import DEFAULT_TAU_S  # noqa: E402
 
 pytestmark = pytest.mark.sitl
@@ -37,24 +36,6 @@ pytestmark = pytest.mark.sitl
 ROOT = Path(__file__).resolve().parents[1]
 CLIENTS = Path(__file__).resolve().parent / "sitl_clients"
 LINE = re.compile(r"vehicle sysid=(\d+) .* port=(\d+) local_port=(\d+)")
-
-
-def _free_base(stride: int, n: int = 1) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 40000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + stride * k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")
 
 
 class Emulator:
@@ -129,7 +110,7 @@ class Monitor(threading.Thread):
 
 
 def test_mavsdk_flies_px4_flavour_offboard_acceleration_and_matches_the_lagged_model(tmp_path):
-    base = _free_base(1)
+    base = free_port_range(1)
     emu = Emulator("--flavour", "px4", "--vehicles", "1", "--base-port", str(base))
     mon = None
     try:
@@ -210,7 +191,7 @@ def test_mavsdk_flies_px4_flavour_offboard_acceleration_and_matches_the_lagged_m
 
 
 def test_mavproxy_switches_ardupilot_flavour_to_guided_arms_and_takes_off(tmp_path):
-    base = _free_base(10)
+    base = free_port_range(1, 10)
     emu = Emulator("--flavour", "ardupilot", "--vehicles", "1", "--base-port", str(base))
     mon = mp = None
     text = ""
@@ -260,7 +241,7 @@ def test_mavproxy_switches_ardupilot_flavour_to_guided_arms_and_takes_off(tmp_pa
 
 
 def test_pymavlink_tlog_of_the_stream_reads_back_with_mavlogdump(tmp_path):
-    base = _free_base(1, n=2)
+    base = free_port_range(2)
     emu = Emulator("--vehicles", "2", "--base-port", str(base), cmd=["formation", "sitl"])
     tlog = tmp_path / "sitl.tlog"
     try:

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import math
 import os
-import random
-import socket
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -20,6 +18,7 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 
 from companion.config import DEFAULT_CONFIG, load_scenario  # noqa: E402
 from mavlink_bridge.geo import GeoOrigin  # noqa: E402
+from mavlink_bridge.testing import free_port_range
 from sitl.autopilot import APM_MODES, px4_mode  # noqa: E402
 from sitl.vehicle import PhysicsParams  # noqa: E402
 from sitl.world import World  # noqa: E402
@@ -30,23 +29,6 @@ HOLD = px4_mode(4, 3)
 ACC_ONLY = 3135
 VEL_ONLY = 3527
 NAN = float("nan")
-
-
-def _free_base(n: int, stride: int) -> int:
-    for _ in range(200):
-        base = random.randint(20000, 40000)
-        ok = True
-        for k in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(("127.0.0.1", base + stride * k))
-            except OSError:
-                ok = False
-            finally:
-                s.close()
-        if ok:
-            return base
-    raise RuntimeError("no free ports")
 
 
 class Client:
@@ -108,7 +90,7 @@ class Client:
 
 def _world(flavour: str, n: int = 1, **kw) -> World:
     stride = 1 if flavour == "px4" else 10
-    return World(SCENARIO, flavour, base_port=_free_base(n, stride), n_vehicles=n, **kw)
+    return World(SCENARIO, flavour, base_port=free_port_range(n, stride), n_vehicles=n, **kw)
 
 
 @pytest.fixture
@@ -548,7 +530,7 @@ def test_lockstep_world_is_deterministic():
 
 
 def test_tcp_link_ardupilot_like_frames_split_across_segments_and_two_clients():
-    base = _free_base(1, 10)
+    base = free_port_range(1, 10)
     w = World(SCENARIO, "ardupilot", link="tcp", base_port=base, n_vehicles=2)
     try:
         ep = w.endpoints[1]

@@ -500,6 +500,16 @@ def _extent(run: RunData) -> tuple[float, float, float, float]:
     return lo_e - pad, hi_e + pad, lo_n - pad, hi_n + pad
 
 
+def _plan_axes(ax, run: RunData) -> None:
+    """North-up plan view (east on x) covering the whole run, equal scales."""
+    e0, e1, n0, n1 = _extent(run)
+    ax.set_xlim(e0, e1)
+    ax.set_ylim(n0, n1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+
+
 def plot_run_trajectories(run: RunData, path: Path, *, zone_every_s: float = 10.0) -> Path:
     """Top view (east right, north up): paths, starts (o), emergency positions (red x),
     protection zones (dotted boxes every ``zone_every_s`` and solid at the end), obstacles,
@@ -527,12 +537,7 @@ def plot_run_trajectories(run: RunData, path: Path, *, zone_every_s: float = 10.
             ax.plot(sl[:, 1], sl[:, 0], "k+", ms=11, mew=1.5, label="slots at end")
     if (run.mode == EMERGENCY).any():
         ax.plot([], [], "x", color="red", label="in emergency")
-    e0, e1, n0, n1 = _extent(run)
-    ax.set_xlim(e0, e1)
-    ax.set_ylim(n0, n1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
+    _plan_axes(ax, run)
     ax.set_title(
         f"{run.name}: trajectories\nprotection zones (half-width {hw:.2f} m): dotted every "
         f"{every * run.period_s:g} s, solid at t = {run.t_s[-1]:.1f} s"
@@ -717,12 +722,7 @@ def write_animation(
 
     fig, ax = plt.subplots(figsize=(6, 6))
     _draw_obstacles(ax, run.obstacles)
-    e0, e1, n0, n1 = _extent(run)
-    ax.set_xlim(e0, e1)
-    ax.set_ylim(n0, n1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
+    _plan_axes(ax, run)
     ax.grid(alpha=0.3)
     dots, trails, zones = [], [], []
     for k, vid in enumerate(run.ids):
