@@ -13,14 +13,12 @@ the 2 s hold and a slower run, while a launch that falls back into the dead-lock
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from companion.config import DEFAULT_CONFIG, load_scenario
 from mavlink_bridge.testing import free_port_range
-from mavlink_bridge.tlog import read_tlog
+from tests.tlog_checks import peer_state_ages
 
 DURATION_S = 40.0
 # launch vs ``formation sim`` (same plant, ideal radio), max position difference over all six
@@ -30,22 +28,6 @@ DURATION_S = 40.0
 # to the west tower in the first steps is 5-12 mm.
 MATCH_8S_M = 1.5
 MATCH_40S_M = 3.0
-
-
-def _peer_state_ages(tlog: Path, vid: int) -> np.ndarray:
-    """At each of ``vid``'s step records: how much older than the step's state time the newest
-    state received from each peer is [s] (UTM_GLOBAL_POSITION ``time`` vs the record's
-    ``time_usec``)."""
-    last: dict[int, float] = {}
-    ages = []
-    for rec in read_tlog(tlog, types=["UTM_GLOBAL_POSITION", "DEBUG_FLOAT_ARRAY"]):
-        m = rec.msg
-        if m.get_type() == "UTM_GLOBAL_POSITION":
-            if m.get_srcSystem() != vid:
-                last[m.get_srcSystem()] = m.time * 1e-6
-        elif last:
-            ages.extend(m.time_usec * 1e-6 - t for t in last.values())
-    return np.array(ages)
 
 
 @pytest.mark.sitl
@@ -99,6 +81,6 @@ def test_paper_scenario_through_launch_reaches_formation_without_collision(tmp_p
     assert first <= MATCH_8S_M and whole <= MATCH_40S_M, (first, whole)
     # the cause of issue 6 stays fixed: each step plans from its peers' states at the step's
     # own instant (they were one period old, dead-reckoned, before)
-    ages = np.concatenate([_peer_state_ages(tmp_path / f"vehicle_{v}.tlog", v) for v in ids])
+    ages = np.concatenate([peer_state_ages(tmp_path / f"vehicle_{v}.tlog", v) for v in ids])
     assert ages.size > 1000
     assert float(np.median(ages)) < 0.01, np.percentile(ages, [50, 90])

@@ -30,6 +30,7 @@ from mavlink_bridge.peers import encode_utm_global_position
 from mavlink_bridge.signing import generate_key_file
 from mavlink_bridge.testing import free_port_range
 from mavlink_bridge.tlog import read_tlog
+from tests.tlog_checks import link_latencies, peer_state_ages
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = str(REPO / "configs" / "launch_three.toml")
@@ -430,14 +431,16 @@ def test_lossy_late_radio(team_factory):
     t0 = team.start()
     codes = team.join(40)
     assert all(c == 0 for c in codes.values()), team.outputs
+    # the radio holds every state 100 ms (team time): none is read sooner after it was sent
+    lat = link_latencies({vid: team.tlog(vid) for vid in team.ids})
+    assert lat.size > 100
+    assert lat.min() > 0.09, np.percentile(lat, [0, 50])
+    # so a step's wait for its peers' states (sent `lead_s` before its state time) ends before
+    # they arrive: it plans from the previous step's, dead-reckoned, one period old or more
+    # (a prompt radio gives under 10 ms, tests/test_launch_paper.py)
     for vid in team.ids:
-        recs = [
-            r
-            for r in read_tlog(team.tlog(vid), types=["UTM_GLOBAL_POSITION"])
-            if r.msg.get_srcSystem() != vid
-        ]
-        ages = np.array([r.timestamp_s - r.msg.time * 1e-6 for r in recs])
-        assert np.median(ages) > 0.09  # 100 ms late (team time)
+        ages = peer_state_ages(team.tlog(vid), vid)
+        assert np.median(ages) > 0.09, np.percentile(ages, [5, 50, 95])
     lost = team.hub.counts["lost"] / max(1, team.hub.counts["lost"] + team.hub.counts["tx"])
     assert 0.15 < lost < 0.25
     assert _separations(team, t0) > team.scenario.protection.collision_distance_m
