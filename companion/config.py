@@ -129,6 +129,8 @@ class RhcConfig:
     deadlock_progress_m: float = 0.3  # ... "progress" = slot error reduced by at least this
     deadlock_turn_timeout_s: float = 20.0  # longest turn of one vehicle in a recovery
     xi_v_plan_margin: float = 0.0  # planned speeds inside (1 - margin) Xi_v (local_problem.py)
+    # a neighbour's predicted box may reach this far into an obstacle margin (rounded peer data)
+    neighbour_obstacle_tolerance_m: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -410,6 +412,10 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         deadlock_progress_m=r.number("deadlock_progress", 0.3 / L, positive=True) * L,
         deadlock_turn_timeout_s=r.number("deadlock_turn_timeout_s", 20.0, positive=True),
         xi_v_plan_margin=r.number("xi_v_plan_margin", 0.0, nonneg=True, at_most=0.5),
+        neighbour_obstacle_tolerance_m=r.number(
+            "neighbour_obstacle_tolerance", 0.01 / L, nonneg=True, at_most=1.0 / L
+        )
+        * L,
     )
     r.finish()
 

@@ -220,6 +220,13 @@ class LocalProblemParams:
         Protection zone half-width hw; pairs need ``|p_i - p_j|_inf >= 2 hw`` (16a)(16b).
     obstacle_margin_m : float
         Vehicle box half-width kept outside every obstacle box.
+    neighbour_obstacle_tolerance_m : float
+        How far a *neighbour's* predicted box may reach into an obstacle's margin. Vehicle i
+        cannot act on a neighbour's obstacle constraint (the neighbour keeps it in its own
+        P_j(t)); it only shapes the prediction. Received states are rounded (1 cm, 1 cm/s on
+        the peer link), and a neighbour braking a few millimetres from an obstacle margin (the
+        paper's vehicle 2 at the west tower) then looks past its braking curve: P_i(t) was
+        infeasible and i stopped for nothing. The own rows stay exact.
     d_safe_m, rho : float
         (19)-(22).
     w_formation_keeping, w_formation_flying, w_terminal, w_input : float
@@ -236,6 +243,12 @@ class LocalProblemParams:
         Optional 1-norm weight on ``v_k - v_ref`` (damping), 0 = off (no rows built).
     w_right_of_way : float
         Cost per non-preferred pair binary per step.
+    right_of_way_min_closing_m_s : float
+        Closing speed below which a pair is not "closing" for the right-of-way rule
+        (:func:`right_of_way_side`). 2 cm/s: above what the peers' 1 cm/s velocity resolution
+        can fake (1.4 cm/s between two rounded planar velocities), far below an encounter's.
+        Larger values change when the rule starts in slow, symmetric crossings (the four-way
+        crossing of tests/test_team.py dead-locks for good at 3 cm/s).
     presolve : bool
         HiGHS presolve.
     """
@@ -262,6 +275,7 @@ class LocalProblemParams:
     mip_rel_gap: float = 1e-4
     w_velocity_tracking: float = 0.0
     w_right_of_way: float = 0.05
+    right_of_way_min_closing_m_s: float = 0.02
     presolve: bool = True
     # benchmarking switches (defaults = the fast formulation)
     reachable_big_m: bool = True  # False: one constant M per family (textbook)
@@ -275,6 +289,7 @@ class LocalProblemParams:
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
     xi_v_plan_margin: float = 0.0  # planned speeds (k >= 1) inside (1 - margin) Xi_v
+    neighbour_obstacle_tolerance_m: float = 0.0  # neighbours' obstacle rows relaxed by this
     reduced_lp: bool = True  # HiGHS sees only the free columns and live rows of each instance
     reduced_lp_memory: bool = True  # its root LP starts from the previous instance's basis
 
@@ -291,6 +306,8 @@ class LocalProblemParams:
             raise ValueError("horizon must be >= 1")
         if not 0.0 <= self.xi_v_plan_margin < 1.0:
             raise ValueError("xi_v_plan_margin must be in [0, 1)")
+        if not 0.0 <= self.neighbour_obstacle_tolerance_m < self.obstacle_margin_m + 1e-12:
+            raise ValueError("neighbour_obstacle_tolerance_m must be in [0, obstacle_margin_m]")
         for arr in (H, h, K):
             if not np.all(np.isfinite(arr)):
                 raise ValueError("non-finite Xi_v or K")
@@ -438,15 +455,26 @@ def reachable_intervals(
 
 
 def right_of_way_side(
-    id_a: int, x_a: np.ndarray, id_b: int, x_b: np.ndarray, n_axes: int
+    id_a: int,
+    x_a: np.ndarray,
+    id_b: int,
+    x_b: np.ndarray,
+    n_axes: int,
+    min_closing_m_s: float = 0.0,
 ) -> tuple[int, int]:
     """Preferred side of the pair (a, b) by the right-of-way rule (Section V).
 
     Both vehicles evaluate it from shared data (ids and states at time t) and get the same
     answer. Let lo/hi be the lower/higher id, ``d = p_hi - p_lo``, ``w = v_hi - v_lo``. If the
-    pair is closing (``d . w < 0``) the preferred final geometry puts hi on the right-hand side of
-    ``w`` (north/east plane, right of (n, e) is (-e, n)): both swerve to their right. Otherwise
-    the side that separates them now (largest ``|d_a|``).
+    pair is closing (closing speed ``-d . w / |d|`` above ``min_closing_m_s``) the preferred
+    final geometry puts hi on the right-hand side of ``w`` (north/east plane, right of (n, e) is
+    (-e, n)): both swerve to their right. Otherwise the side that separates them now (largest
+    ``|d_a|``).
+
+    The threshold matters in formation, where ``w`` is zero up to measurement error: peers'
+    velocities come in 1 cm/s steps (UTM_GLOBAL_POSITION), and a pair "closing" at 4 mm/s
+    would prefer the side they are not on, which costs every step and makes the root LP
+    fractional (a 0.2 ms LP became a 10 ms branch and bound in launch).
 
     Returns
     -------
@@ -461,7 +489,9 @@ def right_of_way_side(
     d = hi_x[:n] - lo_x[:n]
     w = hi_x[n : 2 * n] - lo_x[n : 2 * n]
     r = None
-    if float(d @ w) < 0.0 and float(np.hypot(w[0], w[1])) > 1e-6:
+    dist = float(np.linalg.norm(d))
+    closing = -float(d @ w) / dist if dist > 0.0 else 0.0
+    if closing > max(min_closing_m_s, 0.0) and float(np.hypot(w[0], w[1])) > 1e-6:
         r = np.zeros(n)
         r[0], r[1] = -w[1], w[0]
     if r is None:
@@ -955,7 +985,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         if p.right_of_way:
             pref = np.empty(npair, dtype=int)
             for pi, (v, w) in enumerate(st.pairs):
-                a, sg = right_of_way_side(ids[v], X0[v], ids[w], X0[w], n)
+                a, sg = right_of_way_side(
+                    ids[v], X0[v], ids[w], X0[w], n, p.right_of_way_min_closing_m_s
+                )
                 pref[pi] = side_index(a, sg)
                 others = np.delete(np.arange(ns), pref[pi])
                 cost[st.BP[pi][:, others]] = p.w_right_of_way
@@ -993,9 +1025,9 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
             shape = (len(nom) * no, N, ns)
             Lvo = np.broadcast_to(Lv[:, None], (len(nom), no, N, ns)).reshape(shape)
             Uvo = np.broadcast_to(Uv[:, None], (len(nom), no, N, ns)).reshape(shape)
-            cc = np.broadcast_to(c_obs[None, :, None, :], (len(nom), no, 1, ns)).reshape(
-                len(nom) * no, 1, ns
-            )
+            # neighbours' rows (vehicle index > 0) relaxed by the tolerance, the own row exact
+            tol = np.where(nom > 0, p.neighbour_obstacle_tolerance_m, 0.0)
+            cc = (c_obs[None, :, None, :] - tol[:, None, None, None]).reshape(len(nom) * no, 1, ns)
             place(
                 Lvo,
                 Uvo,
@@ -1779,9 +1811,10 @@ class LocalProblem:
             m = p.obstacle_margin_m
             c_obs = np.where(sides_sg > 0, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)
             for v in range(st.nv):
+                tol = p.neighbour_obstacle_tolerance_m if v > 0 else 0.0
                 for o in range(st.n_obs):
                     cols = st.BO[v, o]
-                    marg = sides_sg * P[v, 1:][:, sides_a] - c_obs[o]
+                    marg = sides_sg * P[v, 1:][:, sides_a] - c_obs[o] + tol
                     marg = np.where(ub[cols] > 0.5, marg, -np.inf)
                     b = np.zeros_like(marg)
                     b[np.arange(N), np.argmax(marg, axis=1)] = 1.0

@@ -98,7 +98,9 @@ def solve_reference(
         cons.append(-dpos + slack >= c_pair - M_pair * (1 - b[:, 1::2]))
         obj = obj + p.rho * cp.sum(eps)  # (22)
         if p.right_of_way:
-            a_p, s_p = right_of_way_side(ids[v], X0[v], ids[w], X0[w], n)
+            a_p, s_p = right_of_way_side(
+                ids[v], X0[v], ids[w], X0[w], n, p.right_of_way_min_closing_m_s
+            )
             mask = np.ones(2 * n)
             mask[side_index(a_p, s_p)] = 0.0
             obj = obj + p.w_right_of_way * cp.sum(b @ mask)
@@ -108,7 +110,7 @@ def solve_reference(
         for o in range(obs.shape[0]):
             b = cp.Variable((N, 2 * n), boolean=True)
             cons += [cp.sum(b, axis=1) >= 1]
-            m = p.obstacle_margin_m
+            m = p.obstacle_margin_m - (p.neighbour_obstacle_tolerance_m if v > 0 else 0.0)
             pos = X[v][1:, :n]
             cons.append(pos >= obs[o, 1][None, :] + m - M_obs * (1 - b[:, 0::2]))
             cons.append(pos <= obs[o, 0][None, :] - m + M_obs * (1 - b[:, 1::2]))

@@ -118,6 +118,10 @@ def local_params(scenario: Scenario, design: SetsDesign) -> LocalProblemParams:
         time_limit_s=rhc.time_limit_s,
         mip_rel_gap=rhc.mip_rel_gap,
         xi_v_plan_margin=rhc.xi_v_plan_margin,
+        neighbour_obstacle_tolerance_m=min(
+            rhc.neighbour_obstacle_tolerance_m,
+            lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m,
+        ),
     )
 
 

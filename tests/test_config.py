@@ -162,3 +162,11 @@ def test_missing_file(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_scenario(p)
     assert str(p) in str(info.value)
+
+
+def test_neighbour_obstacle_tolerance_in_length_units(tmp_path):
+    assert math.isclose(load_scenario(PRESET).rhc.neighbour_obstacle_tolerance_m, 0.01)  # default
+    p = _write(tmp_path, "rho = 10.0", "rho = 10.0\nneighbour_obstacle_tolerance = 0.05")
+    assert math.isclose(load_scenario(p).rhc.neighbour_obstacle_tolerance_m, 0.05 * FOOT)
+    msg = _refused(_write(tmp_path, "rho = 10.0", "rho = 10.0\nneighbour_obstacle_tolerance = -1"))
+    assert "rhc.neighbour_obstacle_tolerance" in msg

@@ -292,6 +292,84 @@ def test_right_of_way_rule_symmetric():
         assert a1 == a2 and s1 == -s2  # both vehicles agree on the geometry
 
 
+def test_right_of_way_ignores_a_closing_speed_below_the_threshold():
+    # a pair in formation, 7 (behind-right) and 3 (ahead-left), separated north: peers' speeds
+    # come in 1 cm/s steps, so 3 can look 4 mm/s slower than 7 without anything happening
+    x3 = np.array([6.096, -3.81, 0.91, 0.0])
+    x7 = np.array([0.0, 0.0, 0.9144, 0.0])
+    side = right_of_way_side(3, x3, 7, x7, 2, min_closing_m_s=0.1)
+    assert side == (0, 1)  # the side that separates them now: 3 north of 7
+    assert right_of_way_side(3, x3, 7, x7, 2) == (1, -1)  # no threshold: 3 to the west
+    # a real encounter, closing at 1 m/s head-on: each to its right (3 west of 7 when 7 comes
+    # from the south), the threshold does not change it
+    x3h = np.array([10.0, 0.0, -0.5, 0.0])
+    x7h = np.array([0.0, 0.0, 0.5, 0.0])
+    assert right_of_way_side(3, x3h, 7, x7h, 2, 0.1) == right_of_way_side(3, x3h, 7, x7h, 2)
+    assert right_of_way_side(3, x3h, 7, x7h, 2, 0.1)[0] == 1
+
+
+def test_formation_instance_with_quantized_peer_speeds_pays_no_right_of_way():
+    """Vehicle 4 in the paper's triangle, its neighbours 2 and 5 as received in launch (speed
+    rounded to 1 cm/s): the plan keeps the formation's sides, so the optimum costs about what
+    the exact instance costs (it paid 20 non-preferred binaries x 0.05 before the threshold)."""
+    exact = make_input(
+        [64.008, 0.0, 0.9144, 0.0],
+        [[70.104, -3.81, 0.9144, 0.0], [70.104, 3.81, 0.9144, 0.0]],
+        slot_self=(0.0, 0.0),
+        slot_nb=[[6.096, -3.81], [6.096, 3.81]],
+        ref0=(64.008, 0.0),
+        ref_vel=(0.9144, 0.0),
+        ids=(4, 2, 5),
+    )
+    rounded = dataclasses.replace(
+        exact, x_neighbours=exact.x_neighbours.copy() * [1, 1, 0, 1] + [0, 0, 0.91, 0]
+    )
+    prob = LocalProblemCache(PARAMS)
+    r_exact, r_rounded = prob.solve(exact), prob.solve(rounded)
+    assert r_exact.feasible and r_rounded.feasible
+    assert r_exact.objective < 0.05
+    # the 4.4 mm/s drift costs formation keeping and inputs, a few hundredths, no more
+    assert r_rounded.objective < r_exact.objective + 0.2, (r_exact.objective, r_rounded.objective)
+    status, obj, _ = solve_reference(PARAMS, rounded)
+    assert status is SolveStatus.OPTIMAL and obj == pytest.approx(r_rounded.objective, rel=1e-6)
+
+
+def _braking_at_obstacle(past_m: float, who: str) -> LocalInput:
+    """A vehicle flying north at v = 5 a Ts towards an obstacle: full braking (a_nom, five
+    steps, exact for the discrete model) stops it ``past_m`` beyond its margin. ``who`` is
+    "neighbour" (the other vehicle is 15 m east, far from everything) or "self"."""
+    a, ts, m = PARAMS.a_nominal_m_s2, TS, PARAMS.obstacle_margin_m
+    v = 5 * a * ts
+    stop = v * v / (2 * a)  # the braking distance, independently of the code under test
+    obstacle = [[3.0, -2.0], [7.0, 2.0]]
+    p0 = 3.0 - m - stop + past_m
+    near = [p0, 0.0, v, 0.0]
+    far = [p0, 15.0, 0.0, 0.0]
+    x_self, x_nb = (far, [near]) if who == "neighbour" else (near, [far])
+    return make_input(x_self, x_nb, slot_nb=[[0.0, 0.0]], obstacles=[obstacle])
+
+
+def test_a_neighbour_may_graze_an_obstacle_margin_by_the_tolerance_the_own_vehicle_not():
+    tol = 0.01
+    exact = LocalProblemCache(dataclasses.replace(PARAMS, neighbour_obstacle_tolerance_m=0.0))
+    loose = LocalProblemCache(dataclasses.replace(PARAMS, neighbour_obstacle_tolerance_m=tol))
+    cases = [
+        ("neighbour", -0.005, exact, SolveStatus.OPTIMAL),  # stops 5 mm short: fine
+        ("neighbour", 0.005, exact, SolveStatus.INFEASIBLE),  # 5 mm past, no tolerance
+        ("neighbour", 0.005, loose, SolveStatus.OPTIMAL),  # rounded peer data: tolerated
+        ("neighbour", 0.015, loose, SolveStatus.INFEASIBLE),  # beyond the tolerance
+        ("self", 0.005, loose, SolveStatus.INFEASIBLE),  # the own rows stay exact
+    ]
+    for who, past, cache, want in cases:
+        inp = _braking_at_obstacle(past, who)
+        res = cache.solve(inp)
+        assert res.status is want, (who, past, cache.params.neighbour_obstacle_tolerance_m)
+        ref_status, ref_obj, _ = solve_reference(cache.params, inp)
+        assert ref_status is want
+        if want is SolveStatus.OPTIMAL:
+            assert res.objective == pytest.approx(ref_obj, rel=1e-6)
+
+
 # ----------------------------------------------------------------------- reference cross-check
 
 
