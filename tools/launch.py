@@ -342,8 +342,13 @@ def launch(
 def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
     """Autopilot positions (team frame) and step records of one companion tlog.
 
-    Returns a dict with ``lpn_t`` (M,) record times [team s], ``lpn_pos`` (M, 3) and ``lpn_vel``
+    Returns a dict with ``lpn_t`` (M,) sample times [team s], ``lpn_pos`` (M, 3) and ``lpn_vel``
     (M, 3) team-frame, and ``steps``: list of :class:`companion.runtime.StepRecord`.
+
+    A sample is dated by the autopilot's ``time_boot_ms`` (:func:`sample_times`), not by when
+    the companion read it: the loop does not read while a step waits for its send time, so
+    samples queue for up to ``lead_s`` and, dated by the read, put every vehicle about 0.1 s
+    (9 cm at the paper's speed) behind where it was.
     """
     from companion.runtime import STEP_NAME, decode_step_record, team_origin_of
     from mavlink_bridge.geo import GeoOrigin
@@ -352,7 +357,7 @@ def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
     team = team_origin_of(scenario)
     n = scenario.model.dimensions
     offset = None
-    t, pos, vel, steps = [], [], [], []
+    t, boot, pos, vel, steps = [], [], [], [], []
     types = ["LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "DEBUG_FLOAT_ARRAY"]
     home_offset = None
     for rec in read_tlog(path, types=types):
@@ -378,14 +383,37 @@ def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
             if off is None or not np.all(np.isfinite(vals)):
                 continue
             t.append(rec.timestamp_s)
+            boot.append(m.time_boot_ms * 1e-3)
             pos.append(vals[:3] + off)
             vel.append(vals[3:])
     return {
-        "lpn_t": np.array(t),
+        "lpn_t": sample_times(np.array(t), np.array(boot)),
         "lpn_pos": np.array(pos).reshape(-1, 3),
         "lpn_vel": np.array(vel).reshape(-1, 3),
         "steps": steps,
     }
+
+
+def sample_times(read_s: np.ndarray, boot_s: np.ndarray, window: int = 101) -> np.ndarray:
+    """Team time at which each autopilot sample was taken, from its read time ``read_s`` (M,)
+    and its ``time_boot_ms`` ``boot_s`` (M,) [s].
+
+    The offset read - boot is the sample's delay plus a constant; its running minimum over
+    ``window`` samples (2 s at 50 Hz: short enough for clock drift) is the constant, taken by
+    the freshest reads. A reboot (boot time going back) starts a new segment. Returns (M,).
+    """
+    from scipy.ndimage import minimum_filter1d
+
+    if read_s.size == 0:
+        return read_s
+    d = read_s - boot_s
+    out = np.empty_like(read_s)
+    cuts = np.flatnonzero(np.diff(boot_s) < 0) + 1
+    for seg in np.split(np.arange(read_s.size), cuts):
+        off = minimum_filter1d(d[seg], size=min(window, seg.size), mode="nearest")
+        out[seg] = boot_s[seg] + off
+    # never after the read, and in order for the interpolation
+    return np.maximum.accumulate(np.minimum(out, read_s))
 
 
 def _interp(t_q: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
