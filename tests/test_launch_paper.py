@@ -25,7 +25,8 @@ DURATION_S = 40.0
 # vehicles. Measured on 7 launch runs after the fix of issue 6 (2026-12-13): 0.31-0.99 m over
 # the first 8 s and 0.34-2.12 m over 40 s; before it, 9.1 m and 33 m. The difference comes from
 # one-step emergencies: the peer messages carry positions to about 1 cm, and vehicle 2's margin
-# to the west tower in the first steps is 5-12 mm.
+# to the west tower in the first steps is 5-12 mm. With P_i(t)'s tolerance of that rounding
+# (06e548a) and the samples dated by time_boot_ms (d324b01): 0.17 m over both.
 MATCH_8S_M = 1.5
 MATCH_40S_M = 3.0
 
