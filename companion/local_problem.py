@@ -245,10 +245,11 @@ class LocalProblemParams:
         Cost per non-preferred pair binary per step.
     right_of_way_min_closing_m_s : float
         Closing speed below which a pair is not "closing" for the right-of-way rule
-        (:func:`right_of_way_side`). 2 cm/s: above what the peers' 1 cm/s velocity resolution
-        can fake (1.4 cm/s between two rounded planar velocities), far below an encounter's.
-        Larger values change when the rule starts in slow, symmetric crossings (the four-way
-        crossing of tests/test_team.py dead-locks for good at 3 cm/s).
+        (:func:`right_of_way_side`). 0 (the rule as written) for exact data; the scheme sets
+        twice the resolution of the peers' velocities (2 cm/s over the peer link: two rounded
+        planar velocities can fake 1.4 cm/s). It changes when the rule starts in slow,
+        symmetric crossings: the four-way crossing of tests/test_team.py dead-locks for good
+        at 3 cm/s and failed once in CI at 2 cm/s, so ``formation sim`` keeps 0.
     presolve : bool
         HiGHS presolve.
     """
@@ -275,7 +276,7 @@ class LocalProblemParams:
     mip_rel_gap: float = 1e-4
     w_velocity_tracking: float = 0.0
     w_right_of_way: float = 0.05
-    right_of_way_min_closing_m_s: float = 0.02
+    right_of_way_min_closing_m_s: float = 0.0
     presolve: bool = True
     # benchmarking switches (defaults = the fast formulation)
     reachable_big_m: bool = True  # False: one constant M per family (textbook)

@@ -41,6 +41,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from companion.config import Scenario
+from companion.local_problem import LocalProblemCache
 from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
 from companion.sets import SetsDesign, design_sets
 from mavlink_bridge.autopilot import (
@@ -53,6 +54,7 @@ from mavlink_bridge.connection import Link, mavlink, open_connection
 from mavlink_bridge.geo import GeoOrigin
 from mavlink_bridge.peers import (
     COMPANION_COMPID,
+    VELOCITY_RESOLUTION_M_S,
     PeerTable,
     encode_companion_heartbeat,
     encode_utm_global_position,
@@ -392,9 +394,7 @@ class StepCore:
         self.adapter = adapter
         self.design = design if design is not None else design_sets(scenario)
         self.xi_v_tolerance = xi_v_tolerance
-        self.scheme = VehicleScheme(
-            scenario, index, design=self.design, xi_v_tolerance=xi_v_tolerance
-        )
+        self.scheme = self._new_scheme()
         self._projections_before = 0  # counted by schemes replaced in reset_plan
         self.peers = PeerTable(scenario.rhc.peer_timeout_s, self.id, self.origin)
         self.max_state_age_s = max_state_age_s
@@ -416,14 +416,19 @@ class StepCore:
         """Forget the previous plan (warm start) and the emergency latch: after a link loss
         nothing computed before it is reused."""
         self._projections_before += self.scheme.velocity_projections
-        self.scheme = VehicleScheme(
+        self.scheme = self._new_scheme(self.scheme.cache)
+        self._clear_commands()
+
+    def _new_scheme(self, cache: LocalProblemCache | None = None) -> VehicleScheme:
+        # peers' velocities arrive in UTM_GLOBAL_POSITION's cm/s steps (right-of-way rule)
+        return VehicleScheme(
             self.scenario,
             self.index,
             design=self.design,
-            cache=self.scheme.cache,
+            cache=cache,
             xi_v_tolerance=self.xi_v_tolerance,
+            peer_velocity_resolution_m_s=VELOCITY_RESOLUTION_M_S,
         )
-        self._clear_commands()
 
     def warm_up(self, t_ref_s: float) -> None:
         """Build and solve P_i(t) once from the current state on a throw-away scheme that
@@ -434,9 +439,7 @@ class StepCore:
             return
         n = self.n
         x = np.concatenate([st.pos_ned_m[:n], st.vel_ned_m_s[:n]])
-        VehicleScheme(self.scenario, self.index, design=self.design, cache=self.scheme.cache).step(
-            0.0, x, self.peer_infos(t_ref_s)
-        )
+        self._new_scheme(self.scheme.cache).step(0.0, x, self.peer_infos(t_ref_s))
 
     def set_last_command(self, u: np.ndarray) -> None:
         """The acceleration actually commanded at the last step (n,) (a re-run sets the

@@ -92,8 +92,14 @@ class StepResult:
     recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
 
 
-def local_params(scenario: Scenario, design: SetsDesign) -> LocalProblemParams:
-    """Parameters of P_i(t) from a scenario and its off-line design (Sections III, V)."""
+def local_params(
+    scenario: Scenario, design: SetsDesign, peer_velocity_resolution_m_s: float = 0.0
+) -> LocalProblemParams:
+    """Parameters of P_i(t) from a scenario and its off-line design (Sections III, V).
+
+    ``peer_velocity_resolution_m_s``: the step of the peers' velocities as received (0 for the
+    exact states of ``formation sim``); the right-of-way rule ignores closing speeds below
+    twice that (:func:`companion.local_problem.right_of_way_side`)."""
     lim, rhc = scenario.limits, scenario.rhc
     return LocalProblemParams(
         model=design.model,
@@ -115,6 +121,7 @@ def local_params(scenario: Scenario, design: SetsDesign) -> LocalProblemParams:
         w_input=rhc.w_input,
         K_emergency=design.controller.K,
         right_of_way=rhc.right_of_way,
+        right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
         time_limit_s=rhc.time_limit_s,
         mip_rel_gap=rhc.mip_rel_gap,
         xi_v_plan_margin=rhc.xi_v_plan_margin,
@@ -144,6 +151,8 @@ class VehicleScheme:
         own or of a nominal peer, at most this fraction outside Xi_v is scaled back onto its
         boundary (counted in ``velocity_projections``); farther out it is used as it is, and
         P_i(t) is infeasible: the emergency stop. 0 disables.
+    peer_velocity_resolution_m_s : float
+        Step of the peers' velocities as received (:func:`local_params`); 0 for exact states.
     """
 
     def __init__(
@@ -153,12 +162,13 @@ class VehicleScheme:
         design: SetsDesign | None = None,
         cache: LocalProblemCache | None = None,
         xi_v_tolerance: float = 0.02,
+        peer_velocity_resolution_m_s: float = 0.0,
     ) -> None:
         self.scenario = scenario
         self.index = index
         self.id = scenario.vehicles[index].id
         self.design = design if design is not None else design_sets(scenario)
-        self.params = local_params(scenario, self.design)
+        self.params = local_params(scenario, self.design, peer_velocity_resolution_m_s)
         self.cache = cache if cache is not None else LocalProblemCache(self.params)
         self.n_axes = self.design.model.n_axes
         self.mode = Mode.NOMINAL

@@ -53,6 +53,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 COMPANION_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+VELOCITY_RESOLUTION_M_S = 0.01  # UTM_GLOBAL_POSITION vx/vy/vz are int16 cm/s
 _FLAGS = (
     mavlink.UTM_DATA_AVAIL_FLAGS_TIME_VALID
     | mavlink.UTM_DATA_AVAIL_FLAGS_POSITION_AVAILABLE

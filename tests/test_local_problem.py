@@ -324,13 +324,14 @@ def test_formation_instance_with_quantized_peer_speeds_pays_no_right_of_way():
     rounded = dataclasses.replace(
         exact, x_neighbours=exact.x_neighbours.copy() * [1, 1, 0, 1] + [0, 0, 0.91, 0]
     )
-    prob = LocalProblemCache(PARAMS)
+    params = dataclasses.replace(PARAMS, right_of_way_min_closing_m_s=0.02)  # as in a companion
+    prob = LocalProblemCache(params)
     r_exact, r_rounded = prob.solve(exact), prob.solve(rounded)
     assert r_exact.feasible and r_rounded.feasible
     assert r_exact.objective < 0.05
     # the 4.4 mm/s drift costs formation keeping and inputs, a few hundredths, no more
     assert r_rounded.objective < r_exact.objective + 0.2, (r_exact.objective, r_rounded.objective)
-    status, obj, _ = solve_reference(PARAMS, rounded)
+    status, obj, _ = solve_reference(params, rounded)
     assert status is SolveStatus.OPTIMAL and obj == pytest.approx(r_rounded.objective, rel=1e-6)
 
 

@@ -134,6 +134,23 @@ def test_xi_v_tolerance_projects_only_slight_overshoots(tmp_path, scenario):
     link.close()
 
 
+def test_companion_right_of_way_allows_for_the_peer_link_rounding(tmp_path, scenario):
+    """Over MAVLink the peers' velocities come in 1 cm/s steps: the right-of-way rule of the
+    companion's P_i(t) ignores closing speeds below 2 cm/s, also after a plan reset; the
+    in-process sim, with exact states, keeps the rule as written."""
+    from companion.scheme import VehicleScheme
+
+    with TlogWriter(tmp_path / "e.tlog"):
+        pass
+    link = open_connection(str(tmp_path / "e.tlog"), source_system=1)
+    core = StepCore(scenario, 0, _adapter(scenario, link))
+    for _ in range(2):
+        assert core.scheme.cache.params.right_of_way_min_closing_m_s == pytest.approx(0.02)
+        core.reset_plan()
+    assert VehicleScheme(scenario, 0).cache.params.right_of_way_min_closing_m_s == 0.0
+    link.close()
+
+
 def test_stepcore_from_a_tlog_sees_own_state_and_peers(tmp_path, scenario):
     """Autopilot and peer messages in a tlog -> team-frame own state and dead-reckoned peers."""
     team = team_origin_of(scenario)
