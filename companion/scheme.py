@@ -101,6 +101,8 @@ def local_params(
     exact states of ``formation sim``); the right-of-way rule ignores closing speeds below
     twice that (:func:`companion.local_problem.right_of_way_side`)."""
     lim, rhc = scenario.limits, scenario.rhc
+    # a vehicle's emergency region plus its own size must stay clear of obstacles
+    obstacle_margin = lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m
     return LocalProblemParams(
         model=design.model,
         horizon=rhc.horizon,
@@ -111,8 +113,7 @@ def local_params(
         xi_v_H=design.xi_v.H,
         xi_v_h=design.xi_v.h,
         zone_half_width_m=design.zone.half_width_m,
-        # a vehicle's emergency region plus its own size must stay clear of obstacles
-        obstacle_margin_m=lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m,
+        obstacle_margin_m=obstacle_margin,
         d_safe_m=rhc.d_safe_m,
         rho=rhc.rho,
         w_formation_keeping=rhc.w_formation_keeping,
@@ -125,10 +126,7 @@ def local_params(
         time_limit_s=rhc.time_limit_s,
         mip_rel_gap=rhc.mip_rel_gap,
         xi_v_plan_margin=rhc.xi_v_plan_margin,
-        neighbour_obstacle_tolerance_m=min(
-            rhc.neighbour_obstacle_tolerance_m,
-            lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m,
-        ),
+        neighbour_obstacle_tolerance_m=min(rhc.neighbour_obstacle_tolerance_m, obstacle_margin),
     )
 
 
