@@ -39,14 +39,19 @@ def test_two_vehicles_swap_head_on():
     assert summarize(run)["collisions"] == 0
 
 
+@pytest.mark.slow
 def test_four_vehicles_crossing_at_one_point():
     r = 12.0
     starts = [[r, 0.0], [0.0, r], [-r, 0.0], [0.0, -r]]
     targets = [[-r, 0.0], [0.0, -r], [r, 0.0], [0.0, r]]
     # symmetric: the decentralized scheme usually dead-locks in the middle, and the recovery
     # (outermost first, others holding) lets them through one after the other, which takes a
-    # while; the dead-lock itself is asserted by the head-on test below
-    s = build(starts, targets, duration_s=120.0)
+    # while; the dead-lock itself is asserted by the head-on test below.
+    # Where the four converge, P_i(t) takes up to 0.1 s and more (three neighbours each), so with
+    # the preset's 0.1 s wall-time limit the incumbent at the limit, and then the whole crossing,
+    # depended on the machine's speed: 2 of 4 runs failed on one machine. A limit that never
+    # binds makes the run deterministic; solve times are benchmarked, not tested.
+    s = build(starts, targets, duration_s=120.0, rhc={"time_limit_s": 30.0})
     run = run_team(s)
     d = min_pair_distance(run)
     assert d > s.protection.collision_distance_m, d
