@@ -247,9 +247,8 @@ class LocalProblemParams:
         Closing speed below which a pair is not "closing" for the right-of-way rule
         (:func:`right_of_way_side`). 0 (the rule as written) for exact data; the scheme sets
         twice the resolution of the peers' velocities (2 cm/s over the peer link: two rounded
-        planar velocities can fake 1.4 cm/s). It changes when the rule starts in slow,
-        symmetric crossings: the four-way crossing of tests/test_team.py dead-locks for good
-        at 3 cm/s and failed once in CI at 2 cm/s, so ``formation sim`` keeps 0.
+        planar velocities can fake 1.4 cm/s). ``formation sim`` has exact states and keeps 0:
+        the threshold changes when the rule starts in slow, symmetric crossings.
     presolve : bool
         HiGHS presolve.
     """
