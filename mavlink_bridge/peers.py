@@ -84,7 +84,7 @@ def _finite3(name: str, v: Sequence[float] | np.ndarray) -> np.ndarray:
 
 
 def _cm_s(v: float) -> int:
-    c = int(round(v * 100.0))
+    c = int(round(v / VELOCITY_RESOLUTION_M_S))
     if abs(c) > _INT16_MAX:
         raise ValueError(f"velocity component {v} m/s does not fit int16 cm/s")
     return c
@@ -234,7 +234,8 @@ def decode_utm_global_position(
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
         raise DecodeError(f"lat/lon out of range: {lat}, {lon}")
     pos = origin.to_ned(lat, lon, m.alt * 1e-3)  # type: ignore[attr-defined]
-    vel = np.array([m.vx, m.vy, m.vz], dtype=float) * 0.01  # type: ignore[attr-defined]
+    cm_s = np.array([m.vx, m.vy, m.vz], dtype=float)  # type: ignore[attr-defined]
+    vel = cm_s * VELOCITY_RESOLUTION_M_S
     fs = int(m.flight_state)  # type: ignore[attr-defined]
     if fs == mavlink.UTM_FLIGHT_STATE_EMERGENCY:
         emergency = True
