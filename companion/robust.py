@@ -1,0 +1,592 @@
+"""Robust design: the plant the controller believes in, its tube, and a robust Xi (issue 10).
+
+The paper's scheme is exact for the double integrator (1). A real vehicle answers an
+acceleration setpoint after a dead time, through a lag, against drag, with gusts and noisy
+sensors. This module derives, off-line and from stated bounds only, what the on-line scheme
+needs to stay feasible and safe on such a plant. Nothing here is tuned to a scenario.
+
+Belief model (per axis, exact discretization)
+    Continuous time ``p' = v``, ``v' = a - c v``, ``tau a' = u(t - d) - a`` (``a = u(t - d)``
+    when ``tau = 0``), with the command ``u`` piecewise constant over the period Ts. The dead
+    time ``d = m Ts + delta`` needs the last ``m`` (or ``m + 1`` when ``delta > 0``) commands as
+    states. State ``xi = [p, v, (a), b_1 .. b_L]``, ``b_l = u_{k-l}``. With ``c = d = tau = 0``
+    it is the double integrator (1) and every bound below is exactly zero.
+
+Tube (constraint tightening, after Mayne et al. 2005 and Richards & How 2004-2006)
+    P_i(t) keeps planning with the double integrator (1), but from its *nominal* state ``z``
+    (the previous plan's ``x_1``), not from the measurement. The vehicle is steered onto the
+    nominal trajectory by the ancillary law::
+
+        u_k = v_k + c z_v,k + K_t (xi_hat_k - zeta_k)
+
+    ``v_k`` the plan's input, ``c z_v`` the drag feed-forward, ``zeta`` the belief state the
+    vehicle would have on the nominal trajectory (positions and velocities of ``z``, extra
+    states driven by the nominal commands), ``xi_hat`` the estimate (:mod:`companion.estimator`)
+    and ``K_t`` an LQR gain of the belief model. The error ``e = xi - zeta`` obeys::
+
+        e+ = (A + B K_t) e + E d_k + G w_k + B K_t eps_k
+
+    with ``d_k`` the mismatch between the belief model and (1) on the nominal trajectory (zero
+    for the ideal plant), ``w`` the gust (an acceleration, ``|w| <= w_bar``) and ``eps`` the
+    estimation error (``|eps| <= eps_bar``, :func:`companion.estimator.error_bound`). From
+    ``e_0 = 0`` every component of ``e_k`` is bounded by the sum of the absolute impulse
+    responses times the bounds (exact worst case for box bounds). P_i(t) is solved with its
+    constraints tightened by those bounds (positions for the zones and obstacles, velocities
+    for the boxes and Xi_v, inputs for the input box): whatever the disturbance within its
+    bounds, the real vehicle then satisfies the original constraints, and the shifted nominal
+    plan stays feasible at t + Ts because the nominal system is exactly (1).
+
+Robust Xi (replaces (6) and, through it, (16c)(16d))
+    The emergency stop runs on the real plant: ``u = -K (x_hat - r_e)`` acting on the belief
+    state's positions and velocities. Xi_R is the maximal robust positively invariant set of
+    ``e+ = (A - B K C) e - B K C eps + G w`` under (3)(8) (Gilbert-Tan on the tightened
+    constraint sequence ``y - sum_{j<k} |Y A_cl^j [G, B K C]| [w_bar, eps_bar]``). (16c)(16d)
+    become the box ``Xi_v,R``: the nominal speeds from which every true state the tube allows
+    (position within ``eps_bar`` of ``r_e``, extra states anywhere in their nominal range, speed
+    within the tube) lies in Xi_R.
+
+Pure: arrays in, arrays out; no clocks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import expm, solve_discrete_are
+
+from companion.sets import _LP, SetComputationError, _normalize, _prune
+
+__all__ = [
+    "InnerLoop",
+    "Disturbances",
+    "AxisModel",
+    "axis_model",
+    "impulse_bound",
+    "TubeDesign",
+    "design_tube",
+    "robust_invariant_set",
+    "RobustXi",
+    "robust_xi",
+    "RobustValidation",
+    "validate_robust_xi",
+]
+
+_TAIL = 1e-9  # impulse-response sums stop once a term and the geometric tail are below this
+
+
+@dataclass(frozen=True)
+class InnerLoop:
+    """What the controller believes about the inner loop (one axis, all axes alike).
+
+    ``delay_s`` dead time of the command [s]; ``tau_s`` first-order lag of the achieved
+    acceleration [s]; ``drag_per_s`` linear drag ``c`` in ``v' = a - c v`` [1/s]."""
+
+    delay_s: float = 0.0
+    tau_s: float = 0.0
+    drag_per_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("delay_s", "tau_s", "drag_per_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"InnerLoop.{name} must be finite and >= 0, got {v!r}")
+
+    @property
+    def ideal(self) -> bool:
+        return self.delay_s == 0.0 and self.tau_s == 0.0 and self.drag_per_s == 0.0
+
+
+@dataclass(frozen=True)
+class Disturbances:
+    """Bounds (not standard deviations) of what the controller must withstand, per axis, SI.
+
+    ``gust_m_s2`` acceleration disturbance; ``position_m``, ``velocity_m_s`` measurement
+    noise of the autopilot's state; ``peer_position_m``, ``peer_velocity_m_s`` error of a peer's
+    state as received (half the link's resolution plus what one period of delay hides)."""
+
+    gust_m_s2: float = 0.0
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    peer_position_m: float = 0.0
+    peer_velocity_m_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name, v in self.__dict__.items():
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"Disturbances.{name} must be finite and >= 0, got {v!r}")
+
+    @property
+    def zero(self) -> bool:
+        return all(v == 0.0 for v in self.__dict__.values())
+
+
+@dataclass(frozen=True)
+class AxisModel:
+    """Belief model of one axis. ``A`` (D, D), ``B`` (D,), ``G`` (D,) the gust input
+    (an acceleration held over the period); ``P, V`` indices of position and velocity;
+    ``extra`` the indices of the further states (achieved acceleration, command buffer)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    G: np.ndarray
+    period_s: float
+    inner: InnerLoop
+    extra: tuple[int, ...] = field(default=())
+    P: int = 0
+    V: int = 1
+
+    @property
+    def dim(self) -> int:
+        return int(self.A.shape[0])
+
+
+def _segment(Ac: np.ndarray, bc: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact flow over ``t`` of ``x' = Ac x + bc u`` with ``u`` constant."""
+    d = Ac.shape[0]
+    M = np.zeros((d + 1, d + 1))
+    M[:d, :d] = Ac
+    M[:d, d] = bc
+    E = expm(M * t)
+    return E[:d, :d], E[:d, d]
+
+
+def axis_model(period_s: float, inner: InnerLoop) -> AxisModel:
+    """Exact per-axis discretization of the belief model (module docstring).
+
+    With an ideal inner loop this is the double integrator (1): ``A = [[1, Ts], [0, 1]]``,
+    ``B = [Ts^2/2, Ts]``.
+    """
+    Ts = float(period_s)
+    c, tau, dly = inner.drag_per_s, inner.tau_s, inner.delay_s
+    lag = tau > 0.0
+    nc = 3 if lag else 2  # continuous states p, v, (a)
+    Ac = np.zeros((nc, nc))
+    bc = np.zeros(nc)
+    Ac[0, 1] = 1.0
+    Ac[1, 1] = -c
+    if lag:
+        Ac[1, 2] = 1.0
+        Ac[2, 2] = -1.0 / tau
+        bc[2] = 1.0 / tau
+    else:
+        bc[1] = 1.0
+    gc = np.zeros(nc)
+    gc[1] = 1.0  # the gust adds to the acceleration directly
+    m = int(math.floor(dly / Ts + 1e-12))
+    delta = dly - m * Ts
+    if delta < 1e-12:
+        delta = 0.0
+    L = m + (1 if delta > 0 else 0)
+    D = nc + L
+    A = np.zeros((D, D))
+    B = np.zeros(D)
+    # physics over the period: [0, delta) driven by u_{k-m-1}, [delta, Ts) by u_{k-m}
+    E2, F2 = _segment(Ac, bc, Ts - delta)
+    if delta > 0:
+        E1, F1 = _segment(Ac, bc, delta)
+        A[:nc, :nc] = E2 @ E1
+        A[:nc, nc + m] += E2 @ F1  # b_{m+1} = u_{k-m-1}
+    else:
+        A[:nc, :nc] = E2
+    if m == 0:
+        B[:nc] += F2
+    else:
+        A[:nc, nc + m - 1] += F2  # b_m = u_{k-m}
+    # buffer shift: b_1+ = u_k, b_l+ = b_{l-1}
+    if L > 0:
+        B[nc] = 1.0
+        for l_ in range(1, L):
+            A[nc + l_, nc + l_ - 1] = 1.0
+    Eg, Fg = _segment(Ac, gc, Ts)
+    G = np.zeros(D)
+    G[:nc] = Fg
+    return AxisModel(A, B, G, Ts, inner, extra=tuple(range(2, D)))
+
+
+def impulse_bound(
+    A_cl: np.ndarray, inputs: np.ndarray, bounds: np.ndarray, C: np.ndarray, max_steps: int = 20000
+) -> np.ndarray:
+    """Worst case of ``|C e_k|`` over all k for ``e+ = A_cl e + inputs @ w``, ``e_0 = 0``,
+    ``|w_i| <= bounds_i``: ``sum_j |C A_cl^j inputs| bounds`` (componentwise).
+
+    Parameters
+    ----------
+    A_cl : ndarray, shape (D, D), Schur stable
+    inputs : ndarray, shape (D, q)
+    bounds : ndarray, shape (q,)
+    C : ndarray, shape (r, D)
+
+    Returns
+    -------
+    ndarray, shape (r,)
+    """
+    A_cl = np.asarray(A_cl, dtype=float)
+    Gw = np.asarray(inputs, dtype=float) * np.asarray(bounds, dtype=float)[None, :]
+    C = np.atleast_2d(np.asarray(C, dtype=float))
+    total = np.zeros(C.shape[0])
+    if not np.any(Gw):
+        return total
+    rho = float(np.max(np.abs(np.linalg.eigvals(A_cl))))
+    if rho >= 1.0:
+        raise ValueError(f"closed loop not Schur stable (spectral radius {rho:.4f})")
+    M = Gw.copy()
+    for _ in range(max_steps):
+        term = np.abs(C @ M).sum(axis=1)
+        total += term
+        M = A_cl @ M
+        norm_next = float(np.abs(M).sum())
+        if norm_next * (1.0 + 1.0 / max(1e-12, 1.0 - rho)) < _TAIL:
+            return total
+    raise ValueError("impulse response did not decay")
+
+
+def _lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
+    b = B.reshape(-1, 1)
+    P = solve_discrete_are(A, b, Q, np.array([[R]]))
+    return -np.linalg.solve(np.array([[R]]) + b.T @ P @ b, b.T @ P @ A).ravel()
+
+
+@dataclass(frozen=True)
+class TubeDesign:
+    """Ancillary gain and tube of one axis (all axes alike).
+
+    ``K`` (D,) the ancillary gain on ``xi_hat - zeta``; ``e_pos_m``, ``e_vel_m_s`` bounds of
+    the true position and velocity about the nominal ones; ``e_extra`` (len(extra),) bounds of
+    the extra states about their nominal values; ``du_m_s2`` bound of the command's departure
+    ``|u - v - c z_v|`` from the plan's input plus drag feed-forward; ``mismatch`` the
+    per-step model mismatch bound used; ``zero`` True when every bound is 0 (ideal plant, no
+    disturbance: the tube is the nominal trajectory itself)."""
+
+    axis: AxisModel
+    K: np.ndarray
+    e_pos_m: float
+    e_vel_m_s: float
+    e_extra: np.ndarray
+    du_m_s2: float
+    mismatch: np.ndarray
+    zero: bool
+
+
+def _mismatch_map(ax: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+    """``d_k = Md @ [z_v, zeta_extra..., v_k]``: belief step minus (1) on the nominal.
+
+    Returns the map (2, 1 + len(extra) + 1) for the (p, v) rows and the extra rows' own
+    update ``zeta_extra+ = Ae @ [z_p, z_v, zeta_extra] + Be u_ff`` (used by the scheme)."""
+    Ts = ax.period_s
+    c = ax.inner.drag_per_s
+    A, B = ax.A, ax.B
+    ne = len(ax.extra)
+    # unknowns: z_p, z_v, zeta_extra (ne), v ; u_ff = v + c z_v
+    cols = 2 + ne + 1
+    Md = np.zeros((2, cols))
+    An = np.array([[1.0, Ts], [0.0, 1.0]])
+    Bn = np.array([0.5 * Ts**2, Ts])
+    for j in range(cols):
+        s = np.zeros(cols)
+        s[j] = 1.0
+        zeta = np.concatenate([s[:2], s[2 : 2 + ne]])
+        v = s[-1]
+        u = v + c * s[1]
+        nxt = A @ zeta + B * u
+        nom = An @ s[:2] + Bn * v
+        Md[:, j] = nxt[:2] - nom
+    # z_p never matters (translation invariance): drop it
+    if np.any(np.abs(Md[:, 0]) > 1e-9):
+        raise AssertionError("belief model is not translation invariant")
+    return Md[:, 1:], np.zeros(0)
+
+
+def design_tube(
+    ax: AxisModel,
+    dist: Disturbances,
+    *,
+    v_max_m_s: float,
+    a_nominal_m_s2: float,
+    estimation_bound: np.ndarray | None = None,
+    q_pos: float = 10.0,
+    q_vel: float = 1.0,
+    r_input: float = 1.0,
+) -> TubeDesign:
+    """Ancillary LQR gain and the tube bounds of one axis.
+
+    Parameters
+    ----------
+    ax : AxisModel
+    dist : Disturbances
+    v_max_m_s : float
+        Largest nominal speed (bounds the drag term of the mismatch).
+    a_nominal_m_s2 : float
+        Nominal input bound of the plan.
+    estimation_bound : ndarray, shape (D,), optional
+        Bound of the estimation error of every belief state (0 when omitted).
+    q_pos, q_vel, r_input : float
+        Weights of the ancillary LQR (on the position and velocity error; extra states get a
+        small weight). They shape the tube, not its validity.
+    """
+    D = ax.dim
+    Q = np.eye(D) * 1e-3
+    Q[ax.P, ax.P] = q_pos
+    Q[ax.V, ax.V] = q_vel
+    K = _lqr(ax.A, ax.B, Q, r_input)
+    A_cl = ax.A + np.outer(ax.B, K)
+    Md, _ = _mismatch_map(ax)
+    ne = len(ax.extra)
+    # bounds of the mismatch's arguments: |z_v| <= v_max, nominal extras within the command
+    # range (they hold past commands or their lagged value), |v| <= a_nom
+    u_ff_max = a_nominal_m_s2 + ax.inner.drag_per_s * v_max_m_s
+    arg = np.concatenate([[v_max_m_s], np.full(ne, u_ff_max), [a_nominal_m_s2]])
+    mism = np.abs(Md) @ arg  # (2,) per-step bound on the (p, v) rows
+    E = np.zeros((D, 2))
+    E[ax.P, 0] = 1.0
+    E[ax.V, 1] = 1.0
+    eps = np.zeros(D) if estimation_bound is None else np.asarray(estimation_bound, dtype=float)
+    inputs = np.column_stack([E, ax.G, np.outer(ax.B, K)])  # d (2), w (1), eps (D)
+    bounds = np.concatenate([mism, [dist.gust_m_s2], eps])
+    Cx = np.eye(D)
+    eb = impulse_bound(A_cl, inputs, bounds, Cx)
+    # command departure: K e + K eps
+    du = float(impulse_bound(A_cl, inputs, bounds, K[None, :])[0] + np.abs(K) @ eps)
+    zero = not np.any(eb) and du == 0.0
+    return TubeDesign(
+        axis=ax,
+        K=K,
+        e_pos_m=float(eb[ax.P]),
+        e_vel_m_s=float(eb[ax.V]),
+        e_extra=eb[list(ax.extra)] if ne else np.zeros(0),
+        du_m_s2=du,
+        mismatch=mism,
+        zero=zero,
+    )
+
+
+def robust_invariant_set(
+    A_cl: np.ndarray,
+    Y: np.ndarray,
+    y: np.ndarray,
+    W_inputs: np.ndarray,
+    w_bounds: np.ndarray,
+    *,
+    direct: np.ndarray | None = None,
+    max_iterations: int = 2000,
+    tol: float = 1e-9,
+) -> np.ndarray:
+    """Maximal robust positively invariant set of ``e+ = A_cl e + W_inputs w``, ``|w| <= w_bounds``
+    inside ``|Y e + direct w| <= y`` (Gilbert-Tan on the tightened sequence).
+
+    ``O = {e : |Y A_cl^k e| <= y - t_k for all k >= 0}``, ``t_k = |direct| w_bounds +
+    sum_{j<k} |Y A_cl^j W_inputs| w_bounds``. Stops at the first k whose rows are all redundant
+    (then O is determined, because ``t_k`` increases and the rows' new parts are implied).
+
+    Returns
+    -------
+    G : ndarray, shape (r, D)
+        Rows of ``{e : |G e| <= 1}`` (symmetric).
+
+    Raises
+    ------
+    SetComputationError
+        If the tightened bounds become non-positive (the disturbance is too large for the
+        limits: no robust invariant set exists) or the iteration does not terminate.
+    """
+    A_cl = np.asarray(A_cl, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    y = np.asarray(y, dtype=float)
+    Wb = np.asarray(W_inputs, dtype=float) * np.asarray(w_bounds, dtype=float)[None, :]
+    t = np.zeros(len(y))
+    if direct is not None:
+        t += np.abs(np.asarray(direct, dtype=float)) @ np.asarray(w_bounds, dtype=float)
+    lp = _LP()
+    Yk = Y.copy()
+    Mk = Wb.copy()
+    rhs = y - t
+    if np.any(rhs <= 0):
+        raise SetComputationError("disturbance bounds exceed the emergency limits at k = 0")
+    G = list(_normalize(Yk, rhs))
+    for k in range(1, max_iterations + 1):
+        t = t + np.abs(Y @ Mk).sum(axis=1)
+        Mk = A_cl @ Mk
+        Yk = Yk @ A_cl
+        rhs = y - t
+        if np.any(rhs <= 0):
+            raise SetComputationError(
+                f"disturbance bounds exceed the emergency limits after {k} steps: no robust "
+                "invariant set"
+            )
+        rows = _normalize(Yk, rhs)
+        added = False
+        Gm = np.array(G)
+        for g in rows:
+            if np.linalg.norm(g) <= 1e-14:
+                continue
+            val, _ = lp.maximize(g, Gm)
+            if val > 1.0 + tol:
+                G.append(g)
+                Gm = np.array(G)
+                added = True
+        if not added:
+            return _prune(np.array(G), lp, tol)
+    raise SetComputationError("robust Gilbert-Tan iteration did not terminate")
+
+
+@dataclass(frozen=True)
+class RobustXi:
+    """Robust emergency set of one axis and the nominal speed box it allows.
+
+    ``G`` (r, D) rows of Xi_R in error coordinates ``e = xi - [r_e, 0, ...]``;
+    ``v_max_true_m_s`` the largest true speed from which a stop stays in Xi_R (position within
+    the estimation bound of r_e, extra states anywhere in ``extra_bounds``);
+    ``ideal_v_max_m_s`` the same without any disturbance (for comparison)."""
+
+    G: np.ndarray
+    K_axis: np.ndarray
+    v_max_true_m_s: float
+    extra_bounds: np.ndarray
+    position_offset_m: float
+
+
+def robust_xi(
+    ax: AxisModel,
+    K_pv: np.ndarray,
+    *,
+    v_er: float,
+    a_er: float,
+    r_er: float,
+    dist: Disturbances,
+    estimation_bound: np.ndarray,
+    extra_bounds: np.ndarray,
+) -> RobustXi:
+    """Xi_R of one axis for the emergency gain ``K_pv = [k_p, k_v]`` acting on the estimate.
+
+    Constraints (3)(8) on the true state: ``|v| <= v_er``, ``|p - r_e| <= r_er``, and the
+    command ``|K_pv (x_hat - r_e)| <= a_er`` (the estimate enters as a direct disturbance).
+    """
+    D = ax.dim
+    Kf = np.zeros(D)
+    Kf[ax.P], Kf[ax.V] = K_pv[0], K_pv[1]
+    A_cl = ax.A - np.outer(ax.B, Kf)
+    eps = np.asarray(estimation_bound, dtype=float)
+    Y = np.zeros((3, D))
+    Y[0, ax.V] = 1.0
+    Y[1] = Kf
+    Y[2, ax.P] = 1.0
+    y = np.array([v_er, a_er, r_er])
+    W = np.column_stack([ax.G, -np.outer(ax.B, Kf)])  # gust, estimation error through K
+    wb = np.concatenate([[dist.gust_m_s2], eps])
+    direct = np.zeros((3, 1 + D))
+    direct[1, 1:] = Kf  # the command row sees K eps directly
+    G = robust_invariant_set(A_cl, Y, y, W, wb, direct=direct)
+    # largest true speed: for every row, |g_v v| + |g_p| off + |g_extra| extra <= 1
+    off = float(eps[ax.P])
+    ext = np.asarray(extra_bounds, dtype=float)
+    gv = np.abs(G[:, ax.V])
+    slack = 1.0 - np.abs(G[:, ax.P]) * off
+    if len(ax.extra):
+        slack = slack - np.abs(G[:, list(ax.extra)]) @ ext
+    if np.any(slack <= 0):
+        raise SetComputationError(
+            "robust Xi admits no speed: the estimation error or the inner-loop states are too "
+            "large for the emergency region"
+        )
+    with np.errstate(divide="ignore"):
+        vmax = float(np.min(np.where(gv > 0, slack / np.where(gv > 0, gv, 1.0), np.inf)))
+    return RobustXi(G, Kf, vmax, ext, off)
+
+
+@dataclass(frozen=True)
+class RobustValidation:
+    """Monte-Carlo and worst-case check of a robust set (``formation sets``).
+
+    ``states`` starting states checked (vertices first); ``sequences`` disturbance sequences
+    per state (worst-case sign patterns and random ones within the bounds); ``violations``
+    trajectories that left a limit or the set; ``worst`` the largest constraint ratio seen
+    (``<= 1`` is inside)."""
+
+    states: int
+    sequences: int
+    violations: int
+    worst: float
+
+    @property
+    def ok(self) -> bool:
+        return self.violations == 0
+
+
+def validate_robust_xi(
+    rx: RobustXi,
+    ax: AxisModel,
+    *,
+    v_er: float,
+    a_er: float,
+    r_er: float,
+    dist: Disturbances,
+    estimation_bound: np.ndarray,
+    n_samples: int = 1000,
+    steps: int = 200,
+    seed: int = 0,
+) -> RobustValidation:
+    """Fly the emergency loop from ``n_samples`` states of Xi_R (its vertices first, then
+    random points inside) under worst-case (bang-bang) and random disturbances within the
+    bounds, and count trajectories that leave (3)(8) or Xi_R itself."""
+    from scipy.spatial import HalfspaceIntersection
+
+    rng = np.random.default_rng(seed)
+    G = rx.G
+    D = ax.dim
+    Hs = np.vstack([G, -G])
+    verts = HalfspaceIntersection(
+        np.hstack([Hs, -np.ones((len(Hs), 1))]), np.zeros(D)
+    ).intersections
+    lo, hi = verts.min(axis=0), verts.max(axis=0)
+    pts = [verts]
+    need = max(0, n_samples - len(verts))
+    got = 0
+    while got < need:
+        cand = rng.uniform(lo, hi, (4 * need + 16, D))
+        cand = cand[np.all(np.abs(cand @ G.T) <= 1.0, axis=1)][: need - got]
+        pts.append(cand)
+        got += len(cand)
+    X0 = np.vstack(pts)
+    eps_b = np.asarray(estimation_bound, dtype=float)
+    Kf = rx.K_axis
+    A, B, Gg = ax.A, ax.B, ax.G
+    worst = 0.0
+    violations = 0
+    n_seq = 0
+    kinds = ("plus", "minus", "alternate", "random", "random")
+    for kind in kinds:
+        X = X0.copy()
+        bad = np.zeros(len(X), dtype=bool)
+        for k in range(steps):
+            if kind == "plus":
+                w = np.full(len(X), dist.gust_m_s2)
+                ep = np.tile(eps_b, (len(X), 1))
+            elif kind == "minus":
+                w = np.full(len(X), -dist.gust_m_s2)
+                ep = -np.tile(eps_b, (len(X), 1))
+            elif kind == "alternate":
+                sgn = 1.0 if (k // 3) % 2 == 0 else -1.0
+                w = np.full(len(X), sgn * dist.gust_m_s2)
+                ep = sgn * np.tile(eps_b, (len(X), 1))
+            else:
+                w = rng.uniform(-1, 1, len(X)) * dist.gust_m_s2
+                ep = rng.uniform(-1, 1, (len(X), D)) * eps_b
+            u = -((X + ep) @ Kf)
+            ratio = np.max(
+                np.column_stack(
+                    [
+                        np.abs(X[:, ax.V]) / v_er,
+                        np.abs(u) / a_er,
+                        np.abs(X[:, ax.P]) / r_er,
+                        np.max(np.abs(X @ G.T), axis=1),
+                    ]
+                ),
+                axis=1,
+            )
+            worst = max(worst, float(ratio.max()))
+            bad |= ratio > 1.0 + 1e-7
+            X = X @ A.T + np.outer(u, B) + np.outer(w, Gg)
+        violations += int(bad.sum())
+        n_seq += len(X)
+    return RobustValidation(len(X0), n_seq, violations, worst)
