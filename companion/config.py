@@ -34,6 +34,9 @@ __all__ = [
     "Obstacle",
     "TeamFrame",
     "SimConfig",
+    "PlantConfig",
+    "BeliefConfig",
+    "plant_presets",
     "load_scenario",
     "parse_scenario",
     "DEFAULT_CONFIG",
@@ -67,6 +70,75 @@ class ModelConfig:
     period_s: float
     dimensions: int  # 2 planar (north, east), 3 full NED
     inner_loop_tau_s: float = 0.0  # plant lag used by sim/SITL (0 = ideal double integrator)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """What sim and SITL fly: the truth (``[plant]``), SI.
+
+    ``preset`` names an identified stack (:func:`plant_presets`), every other field overrides
+    it. ``delay_s`` dead time of the command; ``tau_s`` first-order lag of the achieved
+    acceleration; ``jerk_limit_m_s3`` rate limit of the command (0 = none); ``drag_per_s``
+    linear drag; ``accel_limit_m_s2`` lean cap (inf = none); ``wind_gust_m_s2`` standard
+    deviation of the gust acceleration, correlated over ``wind_tau_s`` (0: a new draw every
+    period); ``position_noise_m``, ``velocity_noise_m_s`` standard deviations of the
+    autopilot's state noise; ``model_error_m_s2`` the preset's identified residual (what a
+    belief model of delay, lag and drag gets wrong, as a bound on the acceleration)."""
+
+    preset: str = "ideal"
+    delay_s: float = 0.0
+    tau_s: float = 0.0
+    jerk_limit_m_s3: float = 0.0
+    drag_per_s: float = 0.0
+    accel_limit_m_s2: float = math.inf
+    wind_gust_m_s2: float = 0.0
+    wind_tau_s: float = 0.0
+    position_noise_m: float = 0.0
+    velocity_noise_m_s: float = 0.0
+    model_error_m_s2: float = 0.0
+
+
+@dataclass(frozen=True)
+class BeliefConfig:
+    """What the controller assumes (``[model]``): the inner loop it plans with and the
+    disturbances its constraints are tightened for, SI. By default the plant itself
+    (``[model] plant = "same"``); ``kappa_sigma`` is how many standard deviations of a Gaussian
+    term the tightening covers."""
+
+    plant: str = "same"
+    delay_s: float = 0.0
+    tau_s: float = 0.0
+    drag_per_s: float = 0.0
+    wind_gust_m_s2: float = 0.0
+    wind_tau_s: float = 0.0
+    position_noise_m: float = 0.0
+    velocity_noise_m_s: float = 0.0
+    model_error_m_s2: float = 0.0
+    kappa_sigma: float = 3.0
+
+    @property
+    def ideal(self) -> bool:
+        return (
+            self.delay_s == self.tau_s == self.drag_per_s == self.wind_gust_m_s2 == 0.0
+            and self.position_noise_m == self.velocity_noise_m_s == self.model_error_m_s2 == 0.0
+        )
+
+
+def plant_presets() -> dict[str, dict[str, float]]:
+    """Identified plant presets (name -> PlantConfig field values, SI).
+
+    "ideal" is the paper's double integrator. The identified stacks come from
+    :mod:`companion.plant` (fits of ../shared/stack_responses, see docs/plants.md)."""
+    presets: dict[str, dict[str, float]] = {"ideal": {}}
+    try:
+        from companion import plant as _plant  # identified stacks, if present
+    except ImportError:
+        return presets
+    fields = set(PlantConfig.__dataclass_fields__) - {"preset"}
+    for name, params in getattr(_plant, "PRESETS", {}).items():
+        values = {k: float(getattr(params, k)) for k in fields if hasattr(params, k)}
+        presets[name] = values
+    return presets
 
 
 @dataclass(frozen=True)
@@ -207,6 +279,8 @@ class Scenario:
     sim: SimConfig
     description: str = ""
     raw: dict = field(default_factory=dict, repr=False, compare=False)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    belief: BeliefConfig = field(default_factory=BeliefConfig)
 
     @property
     def n_vehicles(self) -> int:
@@ -254,6 +328,8 @@ class _Reader:
         at_most: float | None = None,
     ) -> float:
         v = self._get(key, default)
+        if v is None and key not in self.table:
+            return None  # an optional key that is absent (default None)
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise self.fail(key, "a number", v)
         v = float(v)
@@ -358,8 +434,20 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
     r = _sub(src, top, "model")
     period = r.number("period_s", _REQUIRED, positive=True, at_most=10.0)
     dims = r.integer("dimensions", 2, lo=2, hi=3)
-    model = ModelConfig(period, dims, r.number("inner_loop_tau_s", 0.0, nonneg=True))
+    legacy_tau = r.number("inner_loop_tau_s", None, nonneg=True)
     altitude = r.number("altitude", 10.0 / L) * L  # planar flight height above origin
+    belief_raw = {
+        "plant": r.string("plant", "same"),
+        "delay_s": r.number("delay_s", None, nonneg=True, at_most=10.0),
+        "tau_s": r.number("tau_s", None, nonneg=True, at_most=10.0),
+        "drag_per_s": r.number("drag_per_s", None, nonneg=True, at_most=100.0),
+        "wind_gust_m_s2": _scaled(r.number("wind_gust", None, nonneg=True), L),
+        "wind_tau_s": r.number("wind_tau_s", None, nonneg=True),
+        "position_noise_m": _scaled(r.number("position_noise", None, nonneg=True), L),
+        "velocity_noise_m_s": _scaled(r.number("velocity_noise", None, nonneg=True), L),
+        "model_error_m_s2": _scaled(r.number("model_error", None, nonneg=True), L),
+        "kappa_sigma": r.number("kappa_sigma", 3.0, positive=True, at_most=10.0),
+    }
     r.finish()
 
     r = _sub(src, top, "limits")
@@ -500,18 +588,30 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
     r.finish()
 
     r = _sub(src, top, "sim", required=False)
-    sim = SimConfig(
+    legacy_noise = {
+        "wind_gust_m_s2": _scaled(r.number("wind_gust", None, nonneg=True), L),
+        "position_noise_m": _scaled(r.number("position_noise", None, nonneg=True), L),
+        "velocity_noise_m_s": _scaled(r.number("velocity_noise", None, nonneg=True), L),
+    }
+    sim_fields = dict(
         duration_s=r.number("duration_s", 60.0, positive=True),
         seed=r.integer("seed", 0, lo=0),
         formation_tolerance_m=r.number("formation_tolerance", 0.5 / L, positive=True) * L,
         formation_hold_s=r.number("formation_hold_s", 2.0, nonneg=True),
-        wind_gust_m_s2=r.number("wind_gust", 0.0, nonneg=True) * L,
-        position_noise_m=r.number("position_noise", 0.0, nonneg=True) * L,
-        velocity_noise_m_s=r.number("velocity_noise", 0.0, nonneg=True) * L,
         peer_delay_steps=r.integer("peer_delay_steps", 0, lo=0, hi=100),
         peer_loss=r.number("peer_loss", 0.0, nonneg=True, at_most=1.0),
     )
     r.finish()
+
+    plant = _parse_plant(src, top, L, legacy_tau, legacy_noise)
+    belief = _parse_belief(src, belief_raw, plant)
+    model = ModelConfig(period, dims, plant.tau_s)
+    sim = SimConfig(
+        **sim_fields,
+        wind_gust_m_s2=plant.wind_gust_m_s2,
+        position_noise_m=plant.position_noise_m,
+        velocity_noise_m_s=plant.velocity_noise_m_s,
+    )
     top.finish()
 
     scenario = Scenario(
@@ -530,9 +630,82 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         sim=sim,
         description=description,
         raw=data,
+        plant=plant,
+        belief=belief,
     )
     _check_start_geometry(scenario)
     return scenario
+
+
+def _scaled(v: float | None, L: float) -> float | None:
+    return None if v is None else v * L
+
+
+_PLANT_KEYS = {  # [plant] key -> (PlantConfig field, is a length, upper bound)
+    "delay_s": ("delay_s", False, 10.0),
+    "tau_s": ("tau_s", False, 10.0),
+    "jerk_limit": ("jerk_limit_m_s3", True, 1e6),
+    "drag_per_s": ("drag_per_s", False, 100.0),
+    "accel_limit": ("accel_limit_m_s2", True, 1e6),
+    "wind_gust": ("wind_gust_m_s2", True, 1e3),
+    "wind_tau_s": ("wind_tau_s", False, 1e4),
+    "position_noise": ("position_noise_m", True, 1e3),
+    "velocity_noise": ("velocity_noise_m_s", True, 1e3),
+    "model_error": ("model_error_m_s2", True, 1e3),
+}
+
+
+def _parse_plant(
+    src: str, top: _Reader, L: float, legacy_tau: float | None, legacy_noise: dict
+) -> PlantConfig:
+    """``[plant]``: a preset and overrides; ``[model] inner_loop_tau_s`` and ``[sim]`` noise and
+    gust keys (older files) fill the same fields, but never both for one field."""
+    presets = plant_presets()
+    r = _sub(src, top, "plant", required=False)
+    preset = r.string("preset", "ideal")
+    if preset not in presets:
+        raise r.fail("preset", f"one of {sorted(presets)}", preset)
+    values: dict[str, float] = dict(presets[preset])
+    given: dict[str, float] = {}
+    for key, (fname, is_len, hi) in _PLANT_KEYS.items():
+        v = r.number(key, None, nonneg=True, at_most=hi / (L if is_len else 1.0))
+        if v is not None:
+            given[fname] = v * (L if is_len else 1.0)
+    r.finish()
+    legacy = {k: v for k, v in legacy_noise.items() if v is not None}
+    if legacy_tau is not None:
+        legacy["tau_s"] = legacy_tau
+    where = {"tau_s": "model.inner_loop_tau_s", "wind_gust_m_s2": "sim.wind_gust"}
+    where |= {"position_noise_m": "sim.position_noise", "velocity_noise_m_s": "sim.velocity_noise"}
+    for k in legacy:
+        if k in given:
+            raise ConfigError(
+                f"{src}: {where[k]}: given in [plant] too; expected it once (prefer [plant])"
+            )
+    values.update(legacy)
+    values.update(given)
+    return PlantConfig(preset=preset, **values)
+
+
+def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
+    """``[model]``'s belief: ``plant = "same"`` (the [plant] values), a preset name, or
+    "ideal"; any key given in [model] overrides."""
+    name = raw["plant"]
+    presets = plant_presets()
+    fields = [f for f in BeliefConfig.__dataclass_fields__ if f not in ("plant", "kappa_sigma")]
+    if name == "same":
+        base = {f: getattr(plant, f) for f in fields}
+    elif name in presets:
+        p = PlantConfig(preset=name, **presets[name])
+        base = {f: getattr(p, f) for f in fields}
+    else:
+        raise ConfigError(
+            f'{src}: model.plant: expected "same" or one of {sorted(presets)}, got {name!r}'
+        )
+    for f in fields:
+        if raw.get(f) is not None:
+            base[f] = raw[f]
+    return BeliefConfig(plant=name, kappa_sigma=raw["kappa_sigma"], **base)
 
 
 def _check_start_geometry(s: Scenario) -> None:

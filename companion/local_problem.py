@@ -162,6 +162,7 @@ __all__ = [
     "LocalProblem",
     "LocalProblemCache",
     "reachable_intervals",
+    "reachable_intervals_linear",
     "right_of_way_side",
     "emergency_rollout",
     "SPEED_TABLE",
@@ -295,11 +296,14 @@ class LocalProblemParams:
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
-        if self.model.n_states != 2 * n or self.model.n_inputs != n:
-            raise ValueError("LocalProblem needs a double-integrator-shaped model [p; v], u = a")
-        H = np.array(self.xi_v_H, dtype=float).reshape(-1, n)
+        nx = self.model.n_states
+        if nx < 2 * n or nx % n or self.model.n_inputs != n:
+            raise ValueError(
+                "LocalProblem needs a model [p; v; further states per axis], u = a per axis"
+            )
+        H = np.array(self.xi_v_H, dtype=float).reshape(-1, nx - n)  # on (v, further states)
         h = np.array(self.xi_v_h, dtype=float).reshape(-1)
-        K = np.array(self.K_emergency, dtype=float).reshape(n, 2 * n)
+        K = np.array(self.K_emergency, dtype=float).reshape(n, nx)
         if H.shape[0] != h.shape[0]:
             raise ValueError("xi_v_H and xi_v_h disagree in row count")
         if self.horizon < 1:
@@ -320,14 +324,19 @@ class LocalProblemParams:
     def n_axes(self) -> int:
         return self.model.n_axes
 
+    @property
+    def n_states(self) -> int:
+        return self.model.n_states
+
 
 @dataclass(frozen=True)
 class LocalInput:
     """Data of P_i(t) at time t (team NED frame, SI).
 
-    Shapes: ``x_self`` (2 n,), ``x_neighbours`` (k, 2 n), ``neighbour_emergency`` (k,) bool,
-    ``neighbour_r_e`` (k, 2 n), ``slot_self_m`` (n,), ``slot_neighbours_m`` (k, n),
-    ``reference_m`` (N + 1, n) = r(t + k Ts), ``reference_velocity_m_s`` (n,), ``obstacles``
+    Shapes (``nx`` the model's states, ``2 n`` for the double integrator): ``x_self`` (nx,),
+    ``x_neighbours`` (k, nx), ``neighbour_emergency`` (k,) bool, ``neighbour_r_e`` (k, nx),
+    ``slot_self_m`` (n,), ``slot_neighbours_m`` (k, n), ``reference_m`` (N + 1, n) =
+    r(t + k Ts), ``reference_velocity_m_s`` (n,), ``obstacles``
     (o, 2, n) boxes [min, max]. ``relax_xi_v``: hybrid speed relaxation (V-A).
     """
 
@@ -454,6 +463,52 @@ def reachable_intervals(
     return out[m:], out[:m]
 
 
+_REACH_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def reachable_intervals_linear(
+    model: LinearModel, x0: np.ndarray, horizon: int, a_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Outer bounds of the reachable positions of any linear model under ``|u| <= a_max``.
+
+    ``p_k = C A^k x0 + sum_{j<k} C A^(k-1-j) B u_j``, so the interval is the free response
+    plus or minus ``a_max`` times the absolute row sums of the impulse responses. Valid for
+    every model (the speed box is ignored, so it is looser than :func:`reachable_intervals`,
+    which is exact for the double integrator); big-M values only need a valid bound.
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (m, nx)
+
+    Returns
+    -------
+    lo, hi : ndarray, shape (m, N + 1, n)
+    """
+    n = model.n_axes
+    key = (model.A.tobytes(), model.B.tobytes(), horizon)
+    hit = _REACH_CACHE.get(key)
+    if hit is None:
+        nx = model.n_states
+        free = np.empty((horizon + 1, n, nx))
+        spread = np.zeros((horizon + 1, n))
+        Ak = np.eye(nx)
+        for k in range(horizon + 1):
+            free[k] = Ak[:n]
+            Ak = model.A @ Ak
+        # impulse responses C A^j B, summed in absolute value up to k - 1
+        Mj = model.B.copy()
+        acc = np.zeros((n, model.n_inputs))
+        for k in range(1, horizon + 1):
+            acc = acc + np.abs(Mj[:n])
+            spread[k] = acc.sum(axis=1)
+            Mj = model.A @ Mj
+        hit = _REACH_CACHE[key] = (free, spread)
+    free, spread = hit
+    centre = np.einsum("kaj,mj->mka", free, np.asarray(x0, dtype=float))
+    half = a_max * spread[None]
+    return centre - half, centre + half
+
+
 def right_of_way_side(
     id_a: int,
     x_a: np.ndarray,
@@ -509,6 +564,7 @@ def side_index(axis: int, sign: int) -> int:
 def validate_input(params: LocalProblemParams, inp: LocalInput) -> dict:
     """Shapes and finiteness of ``inp``; returns float arrays. Raises ValueError."""
     n = params.n_axes
+    nx = params.n_states
     N = params.horizon
 
     def arr(name: str, shape: tuple) -> np.ndarray:
@@ -521,16 +577,16 @@ def validate_input(params: LocalProblemParams, inp: LocalInput) -> dict:
 
     xn = np.asarray(inp.x_neighbours, dtype=float)
     if xn.ndim != 2:
-        xn = xn.reshape(-1, 2 * n)
+        xn = xn.reshape(-1, nx)
     k = xn.shape[0]
     obs = np.asarray(inp.obstacles, dtype=float)
     if obs.size == 0:
         obs = obs.reshape(0, 2, n)
     o = obs.shape[0]
     out = {
-        "x_self": arr("x_self", (2 * n,)),
-        "x_neighbours": arr("x_neighbours", (k, 2 * n)),
-        "r_e": arr("neighbour_r_e", (k, 2 * n)),
+        "x_self": arr("x_self", (nx,)),
+        "x_neighbours": arr("x_neighbours", (k, nx)),
+        "r_e": arr("neighbour_r_e", (k, nx)),
         "slot_self": arr("slot_self_m", (n,)),
         "slot_nb": arr("slot_neighbours_m", (k, n)),
         "ref": arr("reference_m", (N + 1, n)),
@@ -560,6 +616,7 @@ def _xi_box(H: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray] | Non
     row of H has one nonzero, every axis is bounded both ways); else None."""
     if H.size == 0:
         return None
+    n = H.shape[1]
     nz = H != 0.0
     if not np.all(nz.sum(axis=1) == 1):
         return None
@@ -585,7 +642,7 @@ class _Structure:
         p = params
         self.p = p
         n, N = p.n_axes, p.horizon
-        nx, nu = 2 * n, n
+        nx, nu = p.n_states, n
         nv = n_nb + 1
         self.n, self.N, self.nv, self.n_nb, self.n_obs = n, N, nv, n_nb, n_obs
         self.templates: dict[bool, tuple] = {}  # per relax flag: constant bounds (_templates)
@@ -650,13 +707,13 @@ class _Structure:
         # (16c)(16d) Xi_v: H v_k <= h, k = 0..N. A box Xi_v (every row of H on one axis, the
         # per-axis design of sets.py) is column bounds instead: a third fewer LP rows.
         H = p.xi_v_H
-        self.xi_box = _xi_box(H, p.xi_v_h)
+        self.xi_box = _xi_box(H, p.xi_v_h) if H.shape[1] == n else None
         n_xi_rows = 0 if self.xi_box is not None else H.shape[0]
         self.R_xi = new_rows((nv, N + 1, n_xi_rows))
         for v in range(nv):
             for k in range(N + 1):
                 for r in range(n_xi_rows):
-                    for a in range(n):
+                    for a in range(H.shape[1]):  # velocities, then further states
                         if H[r, a] != 0.0:
                             put(self.R_xi[v, k, r], self.X[v, k, n + a], H[r, a])
 
@@ -783,13 +840,14 @@ def _xi_extents(params: LocalProblemParams) -> np.ndarray:
     from scipy.optimize import linprog
 
     n = params.n_axes
+    m = params.xi_v_H.shape[1]  # velocities first, then further states (augmented model)
     ext = np.empty(n)
     for a in range(n):
         best = 0.0
         for sg in (1.0, -1.0):
-            c = np.zeros(n)
+            c = np.zeros(m)
             c[a] = -sg
-            res = linprog(c, A_ub=params.xi_v_H, b_ub=params.xi_v_h, bounds=[(None, None)] * n)
+            res = linprog(c, A_ub=params.xi_v_H, b_ub=params.xi_v_h, bounds=[(None, None)] * m)
             val = -res.fun if res.status == 0 else math.inf
             best = max(best, val)
         ext[a] = best
@@ -819,8 +877,8 @@ def _templates(
         keep = 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
         lo_v = np.maximum(lo_v, keep * st.xi_box[0])
         hi_v = np.minimum(hi_v, keep * st.xi_box[1])
-    col_lb[st.X[:, 1:, n:]] = lo_v
-    col_ub[st.X[:, 1:, n:]] = hi_v
+    col_lb[st.X[:, 1:, n : 2 * n]] = lo_v
+    col_ub[st.X[:, 1:, n : 2 * n]] = hi_v
     for cols in (st.EPS, st.BP, st.BO):
         col_lb[cols] = 0.0
         col_ub[cols] = 1.0
@@ -848,7 +906,10 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     traj_lo = np.empty((nv, N + 1, n))
     traj_hi = np.empty((nv, N + 1, n))
     nom = np.flatnonzero(~em)
-    lo, hi = reachable_intervals(X0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None])
+    if p.n_states == 2 * n:
+        lo, hi = reachable_intervals(X0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None])
+    else:
+        lo, hi = reachable_intervals_linear(p.model, X0[nom], N, p.a_nominal_m_s2)
     traj_lo[nom], traj_hi[nom] = lo, hi
     for v in np.flatnonzero(em):
         xs, us = emergency_rollout(p.model, p.K_emergency, X0[v], d["r_e"][v - 1], N)
@@ -870,7 +931,7 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         lo_b, hi_b = st.xi_box
         # k = 0 is the measured speed: outside the box, P_i(t) is infeasible (HiGHS's primal
         # feasibility tolerance, as the rows had)
-        v0 = X0[nom, n:]
+        v0 = X0[nom, n : 2 * n]
         x0_outside = bool(np.any(v0 > hi_b + _FEAS_TOL) or np.any(v0 < lo_b - _FEAS_TOL))
     # 1-norm targets
     t = np.zeros(len(st.abs_kind))
@@ -1854,8 +1915,10 @@ class LocalProblemCache:
         obs = np.asarray(inp.obstacles, dtype=float)
         k = xn.shape[0] if xn.ndim == 2 else (0 if xn.size == 0 else -1)
         o = obs.shape[0] if obs.ndim == 3 else (0 if obs.size == 0 else -1)
-        if k < 0 or o < 0 or (xn.ndim == 2 and xn.shape[1] != 2 * n):
-            raise ValueError(f"x_neighbours must be (k, {2 * n}), obstacles (o, 2, {n})")
+        if k < 0 or o < 0 or (xn.ndim == 2 and xn.shape[1] != self.params.n_states):
+            raise ValueError(
+                f"x_neighbours must be (k, {self.params.n_states}), obstacles (o, 2, {n})"
+            )
         ws = warm_start
         if ws is not None and (ws.states_neighbours is None or ws.states_neighbours.shape[0] != k):
             ws = None

@@ -28,9 +28,11 @@ Tube (constraint tightening, after Mayne et al. 2005 and Richards & How 2004-200
 
     with ``d_k`` the mismatch between the belief model and (1) on the nominal trajectory (zero
     for the ideal plant), ``w`` the gust (an acceleration, ``|w| <= w_bar``) and ``eps`` the
-    estimation error (``|eps| <= eps_bar``, :func:`companion.estimator.error_bound`). From
-    ``e_0 = 0`` every component of ``e_k`` is bounded by the sum of the absolute impulse
-    responses times the bounds (exact worst case for box bounds). P_i(t) is solved with its
+    estimation error of the filter (:mod:`companion.estimator`). From ``e_0 = 0`` the bounded
+    terms add at most the sum of the absolute impulse responses times their bounds (the exact
+    worst case), the Gaussian ones (gust, sensor noise through the filter) ``kappa`` standard
+    deviations of their stationary effect, from the joint covariance of loop, filter and gust
+    (:func:`stochastic_system`). P_i(t) is solved with its
     constraints tightened by those bounds (positions for the zones and obstacles, velocities
     for the boxes and Xi_v, inputs for the input box): whatever the disturbance within its
     bounds, the real vehicle then satisfies the original constraints, and the shifted nominal
@@ -100,15 +102,24 @@ class InnerLoop:
 
 @dataclass(frozen=True)
 class Disturbances:
-    """Bounds (not standard deviations) of what the controller must withstand, per axis, SI.
+    """What the controller must withstand, per axis, SI.
 
-    ``gust_m_s2`` acceleration disturbance; ``position_m``, ``velocity_m_s`` measurement
-    noise of the autopilot's state; ``peer_position_m``, ``peer_velocity_m_s`` error of a peer's
-    state as received (half the link's resolution plus what one period of delay hides)."""
+    Random terms are Gaussian with the given standard deviation and enter the tightening as
+    ``kappa`` standard deviations of their accumulated effect (exact for a Gauss-Markov
+    source); bounded terms enter with their worst case.
 
-    gust_m_s2: float = 0.0
-    position_m: float = 0.0
-    velocity_m_s: float = 0.0
+    ``gust_std_m_s2``, ``gust_tau_s``: acceleration disturbance, first-order Gauss-Markov
+    with correlation time ``gust_tau_s`` (0: independent from period to period);
+    ``position_std_m``, ``velocity_std_m_s``: measurement noise of the autopilot's state;
+    ``model_error_m_s2``: bound of the acceleration the belief model gets wrong (the residual
+    of the plant preset's identification); ``peer_position_m``, ``peer_velocity_m_s``: bound
+    of a peer's state error as received (link rounding and one period of delay)."""
+
+    gust_std_m_s2: float = 0.0
+    gust_tau_s: float = 0.0
+    position_std_m: float = 0.0
+    velocity_std_m_s: float = 0.0
+    model_error_m_s2: float = 0.0
     peer_position_m: float = 0.0
     peer_velocity_m_s: float = 0.0
 
@@ -119,7 +130,11 @@ class Disturbances:
 
     @property
     def zero(self) -> bool:
-        return all(v == 0.0 for v in self.__dict__.values())
+        return all(v == 0.0 for k, v in self.__dict__.items() if k != "gust_tau_s")
+
+    def gust_pole(self, period_s: float) -> float:
+        """Per-period correlation ``phi`` of the gust (0: white)."""
+        return math.exp(-period_s / self.gust_tau_s) if self.gust_tau_s > 0 else 0.0
 
 
 @dataclass(frozen=True)
@@ -248,6 +263,62 @@ def _lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
     return -np.linalg.solve(np.array([[R]]) + b.T @ P @ b, b.T @ P @ A).ravel()
 
 
+def _gust_system(A_cl: np.ndarray, G: np.ndarray, std: float, phi: float):
+    """``[e; w]+ = [[A_cl, G], [0, phi]] [e; w] + [0; s] xi``, ``xi ~ N(0, 1)``: the gust as a
+    first-order Gauss-Markov state with stationary standard deviation ``std``. With
+    ``phi = 0`` the gust is white (one draw per period) and the system is equivalent to
+    ``e+ = A_cl e + G w``."""
+    D = A_cl.shape[0]
+    Aa = np.zeros((D + 1, D + 1))
+    Aa[:D, :D] = A_cl
+    Aa[:D, D] = G
+    Aa[D, D] = phi
+    q = np.zeros(D + 1)
+    q[D] = std * math.sqrt(max(0.0, 1.0 - phi**2))
+    # a white gust acts in the same period it is drawn: start the state at its stationary law
+    return Aa, q
+
+
+def gust_std_series(
+    A_cl: np.ndarray, G: np.ndarray, C: np.ndarray, std: float, phi: float, steps: int
+) -> np.ndarray:
+    """Standard deviation of ``C e_k`` (k = 0..steps) from ``e_0 = 0`` under the gust, with the
+    gust itself stationary at k = 0.
+
+    Returns
+    -------
+    ndarray, shape (steps + 1, r)
+    """
+    C = np.atleast_2d(np.asarray(C, dtype=float))
+    D = A_cl.shape[0]
+    out = np.zeros((steps + 1, C.shape[0]))
+    if std <= 0.0:
+        return out
+    Aa, q = _gust_system(A_cl, G, std, phi)
+    X = np.zeros((D + 1, D + 1))
+    X[D, D] = std**2
+    Ca = np.hstack([C, np.zeros((C.shape[0], 1))])
+    for k in range(steps + 1):
+        out[k] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Ca, X, Ca), 0.0, None))
+        X = Aa @ X @ Aa.T + np.outer(q, q)
+    return out
+
+
+def gust_std_stationary(
+    A_cl: np.ndarray, G: np.ndarray, C: np.ndarray, std: float, phi: float
+) -> np.ndarray:
+    """Stationary standard deviation of ``C e`` under the gust (the supremum over k)."""
+    from scipy.linalg import solve_discrete_lyapunov
+
+    C = np.atleast_2d(np.asarray(C, dtype=float))
+    if std <= 0.0:
+        return np.zeros(C.shape[0])
+    Aa, q = _gust_system(A_cl, G, std, phi)
+    X = solve_discrete_lyapunov(Aa, np.outer(q, q))
+    Ca = np.hstack([C, np.zeros((C.shape[0], 1))])
+    return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Ca, X, Ca), 0.0, None))
+
+
 @dataclass(frozen=True)
 class TubeDesign:
     """Ancillary gain and tube of one axis (all axes alike).
@@ -298,13 +369,97 @@ def _mismatch_map(ax: AxisModel) -> tuple[np.ndarray, np.ndarray]:
     return Md[:, 1:], np.zeros(0)
 
 
+def _measure_matrix(ax: AxisModel) -> np.ndarray:
+    C = np.zeros((2, ax.dim))
+    C[0, ax.P] = 1.0
+    C[1, ax.V] = 1.0
+    return C
+
+
+def stochastic_system(
+    ax: AxisModel,
+    A_loop: np.ndarray,
+    B_eps: np.ndarray,
+    L: np.ndarray | None,
+    dist: Disturbances,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint linear system of a loop's error, the estimation error and the gust.
+
+    State ``s = [e (D), eps (D), w (1)]``::
+
+        e+   = A_loop e + B_eps eps + G w
+        eps+ = (I - L C)(A eps - G w) + L n          (a-posteriori error of the filter)
+        w+   = phi w + sqrt(1 - phi^2) s_w xi
+
+    driven by white ``xi`` and measurement noise ``n ~ N(0, diag(s_p^2, s_v^2))``. ``L`` is the
+    filter's gain (None: exact measurement, no estimation error).
+
+    Returns
+    -------
+    As : ndarray, shape (2 D + 1, 2 D + 1)
+    Qs : ndarray, shape (2 D + 1, 2 D + 1)
+        Covariance of the driving noise per period.
+    X0 : ndarray, shape (2 D + 1, 2 D + 1)
+        Stationary covariance of (eps, w) with ``e = 0``: the state in which a loop starts.
+    """
+    from scipy.linalg import solve_discrete_lyapunov
+
+    D = ax.dim
+    phi = dist.gust_pole(ax.period_s)
+    As = np.zeros((2 * D + 1, 2 * D + 1))
+    As[:D, :D] = A_loop
+    As[:D, D : 2 * D] = B_eps
+    As[:D, 2 * D] = ax.G
+    Cm = _measure_matrix(ax)
+    if L is None:
+        IL = np.zeros((D, D))
+        Ln = np.zeros((D, 2))
+    else:
+        IL = np.eye(D) - np.asarray(L, dtype=float) @ Cm
+        Ln = np.asarray(L, dtype=float) * np.array([dist.position_std_m, dist.velocity_std_m_s])
+    As[D : 2 * D, D : 2 * D] = IL @ ax.A
+    As[D : 2 * D, 2 * D] = -IL @ ax.G
+    As[2 * D, 2 * D] = phi
+    q = np.zeros((2 * D + 1, 3))
+    q[2 * D, 0] = dist.gust_std_m_s2 * math.sqrt(max(0.0, 1.0 - phi**2))
+    q[D : 2 * D, 1:] = Ln
+    Qs = q @ q.T
+    sub = slice(D, 2 * D + 1)
+    X0 = np.zeros_like(As)
+    if np.any(Qs):
+        X0[sub, sub] = solve_discrete_lyapunov(As[sub, sub], Qs[sub, sub])
+    return As, Qs, X0
+
+
+def _row_std(X: np.ndarray, C: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", C, X, C), 0.0, None))
+
+
+def stationary_std(As: np.ndarray, Qs: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Stationary standard deviation of ``C s`` of :func:`stochastic_system`."""
+    from scipy.linalg import solve_discrete_lyapunov
+
+    if not np.any(Qs):
+        return np.zeros(np.atleast_2d(C).shape[0])
+    return _row_std(solve_discrete_lyapunov(As, Qs), np.atleast_2d(C))
+
+
+def estimation_std(ax: AxisModel, L: np.ndarray | None, dist: Disturbances) -> np.ndarray:
+    """Stationary standard deviation of the estimation error of every belief state (D,)."""
+    D = ax.dim
+    As, Qs, X0 = stochastic_system(ax, np.zeros((D, D)), np.zeros((D, D)), L, dist)
+    return np.sqrt(np.clip(np.diag(X0)[D : 2 * D], 0.0, None))
+
+
 def design_tube(
     ax: AxisModel,
     dist: Disturbances,
     *,
     v_max_m_s: float,
     a_nominal_m_s2: float,
-    estimation_bound: np.ndarray | None = None,
+    filter_gain: np.ndarray | None = None,
+    kappa: float = 3.0,
+    nominal_is_belief: bool = True,
     q_pos: float = 10.0,
     q_vel: float = 1.0,
     r_input: float = 1.0,
@@ -319,8 +474,14 @@ def design_tube(
         Largest nominal speed (bounds the drag term of the mismatch).
     a_nominal_m_s2 : float
         Nominal input bound of the plan.
-    estimation_bound : ndarray, shape (D,), optional
-        Bound of the estimation error of every belief state (0 when omitted).
+    filter_gain : ndarray, shape (D, 2), optional
+        Gain of the state estimator (:mod:`companion.estimator`); None = exact measurement.
+    kappa : float
+        Standard deviations of the Gaussian terms' accumulated effect that the tube covers.
+    nominal_is_belief : bool
+        True when P_i(t) plans with the belief model itself (the augmented model): no
+        model mismatch between plan and belief. False: the plan is the double integrator (1)
+        and the belief's lag, dead time and drag are a bounded mismatch (much larger tubes).
     q_pos, q_vel, r_input : float
         Weights of the ancillary LQR (on the position and velocity error; extra states get a
         small weight). They shape the tube, not its validity.
@@ -331,23 +492,28 @@ def design_tube(
     Q[ax.V, ax.V] = q_vel
     K = _lqr(ax.A, ax.B, Q, r_input)
     A_cl = ax.A + np.outer(ax.B, K)
-    Md, _ = _mismatch_map(ax)
     ne = len(ax.extra)
-    # bounds of the mismatch's arguments: |z_v| <= v_max, nominal extras within the command
-    # range (they hold past commands or their lagged value), |v| <= a_nom
-    u_ff_max = a_nominal_m_s2 + ax.inner.drag_per_s * v_max_m_s
-    arg = np.concatenate([[v_max_m_s], np.full(ne, u_ff_max), [a_nominal_m_s2]])
-    mism = np.abs(Md) @ arg  # (2,) per-step bound on the (p, v) rows
+    if nominal_is_belief:
+        mism = np.zeros(2)
+    else:
+        Md, _ = _mismatch_map(ax)
+        # bounds of the mismatch's arguments: |z_v| <= v_max, nominal extras within the
+        # command range (they hold past commands or their lagged value), |v| <= a_nom
+        u_ff_max = a_nominal_m_s2 + ax.inner.drag_per_s * v_max_m_s
+        arg = np.concatenate([[v_max_m_s], np.full(ne, u_ff_max), [a_nominal_m_s2]])
+        mism = np.abs(Md) @ arg  # (2,) per-step bound on the (p, v) rows
     E = np.zeros((D, 2))
     E[ax.P, 0] = 1.0
     E[ax.V, 1] = 1.0
-    eps = np.zeros(D) if estimation_bound is None else np.asarray(estimation_bound, dtype=float)
-    inputs = np.column_stack([E, ax.G, np.outer(ax.B, K)])  # d (2), w (1), eps (D)
-    bounds = np.concatenate([mism, [dist.gust_m_s2], eps])
-    Cx = np.eye(D)
-    eb = impulse_bound(A_cl, inputs, bounds, Cx)
-    # command departure: K e + K eps
-    du = float(impulse_bound(A_cl, inputs, bounds, K[None, :])[0] + np.abs(K) @ eps)
+    inputs = np.column_stack([E, ax.G])  # mismatch (2), model error (1): bounded
+    bounds = np.concatenate([mism, [dist.model_error_m_s2]])
+    As, Qs, _ = stochastic_system(ax, A_cl, np.outer(ax.B, K), filter_gain, dist)
+    Ce = np.hstack([np.eye(D), np.zeros((D, D + 1))])
+    Cu = np.concatenate([K, K, [0.0]])[None, :]  # u - v - c z_v = K e + K eps
+    eb = impulse_bound(A_cl, inputs, bounds, np.eye(D)) + kappa * stationary_std(As, Qs, Ce)
+    du = float(
+        impulse_bound(A_cl, inputs, bounds, K[None, :])[0] + kappa * stationary_std(As, Qs, Cu)[0]
+    )
     zero = not np.any(eb) and du == 0.0
     return TubeDesign(
         axis=ax,
@@ -365,19 +531,17 @@ def robust_invariant_set(
     A_cl: np.ndarray,
     Y: np.ndarray,
     y: np.ndarray,
-    W_inputs: np.ndarray,
-    w_bounds: np.ndarray,
+    tightening,
     *,
-    direct: np.ndarray | None = None,
     max_iterations: int = 2000,
     tol: float = 1e-9,
 ) -> np.ndarray:
-    """Maximal robust positively invariant set of ``e+ = A_cl e + W_inputs w``, ``|w| <= w_bounds``
-    inside ``|Y e + direct w| <= y`` (Gilbert-Tan on the tightened sequence).
+    """Maximal robust positively invariant set ``{e : |Y A_cl^k e| <= y - t_k, k >= 0}``.
 
-    ``O = {e : |Y A_cl^k e| <= y - t_k for all k >= 0}``, ``t_k = |direct| w_bounds +
-    sum_{j<k} |Y A_cl^j W_inputs| w_bounds``. Stops at the first k whose rows are all redundant
-    (then O is determined, because ``t_k`` increases and the rows' new parts are implied).
+    ``tightening(k)`` returns ``t_k`` (q,), non-decreasing in k: what the disturbances can add
+    to each constraint row by step k (bounded terms in the worst case, Gaussian ones as kappa
+    standard deviations). Gilbert-Tan: stops at the first k whose rows are all redundant;
+    since ``t_k`` is non-decreasing the set is then determined.
 
     Returns
     -------
@@ -393,22 +557,15 @@ def robust_invariant_set(
     A_cl = np.asarray(A_cl, dtype=float)
     Y = np.asarray(Y, dtype=float)
     y = np.asarray(y, dtype=float)
-    Wb = np.asarray(W_inputs, dtype=float) * np.asarray(w_bounds, dtype=float)[None, :]
-    t = np.zeros(len(y))
-    if direct is not None:
-        t += np.abs(np.asarray(direct, dtype=float)) @ np.asarray(w_bounds, dtype=float)
     lp = _LP()
     Yk = Y.copy()
-    Mk = Wb.copy()
-    rhs = y - t
+    rhs = y - tightening(0)
     if np.any(rhs <= 0):
         raise SetComputationError("disturbance bounds exceed the emergency limits at k = 0")
     G = list(_normalize(Yk, rhs))
     for k in range(1, max_iterations + 1):
-        t = t + np.abs(Y @ Mk).sum(axis=1)
-        Mk = A_cl @ Mk
         Yk = Yk @ A_cl
-        rhs = y - t
+        rhs = y - tightening(k)
         if np.any(rhs <= 0):
             raise SetComputationError(
                 f"disturbance bounds exceed the emergency limits after {k} steps: no robust "
@@ -435,9 +592,9 @@ class RobustXi:
     """Robust emergency set of one axis and the nominal speed box it allows.
 
     ``G`` (r, D) rows of Xi_R in error coordinates ``e = xi - [r_e, 0, ...]``;
+    ``K_axis`` (D,) the emergency gain on the belief state estimate;
     ``v_max_true_m_s`` the largest true speed from which a stop stays in Xi_R (position within
-    the estimation bound of r_e, extra states anywhere in ``extra_bounds``);
-    ``ideal_v_max_m_s`` the same without any disturbance (for comparison)."""
+    ``position_offset_m`` of r_e, extra states anywhere in ``extra_bounds``)."""
 
     G: np.ndarray
     K_axis: np.ndarray
@@ -448,37 +605,56 @@ class RobustXi:
 
 def robust_xi(
     ax: AxisModel,
-    K_pv: np.ndarray,
+    K_axis: np.ndarray,
     *,
     v_er: float,
     a_er: float,
     r_er: float,
     dist: Disturbances,
-    estimation_bound: np.ndarray,
+    filter_gain: np.ndarray | None,
     extra_bounds: np.ndarray,
+    kappa: float = 3.0,
 ) -> RobustXi:
-    """Xi_R of one axis for the emergency gain ``K_pv = [k_p, k_v]`` acting on the estimate.
+    """Xi_R of one axis for the emergency gain ``K_axis`` (D,) (or ``[k_p, k_v]``) acting on
+    the estimate: ``u = -K (xi_hat - [r_e, 0, ...])``.
 
     Constraints (3)(8) on the true state: ``|v| <= v_er``, ``|p - r_e| <= r_er``, and the
-    command ``|K_pv (x_hat - r_e)| <= a_er`` (the estimate enters as a direct disturbance).
+    command ``|K (e + eps)| <= a_er``. The model error is bounded (worst case); gust and
+    estimation error are Gaussian, started stationary at the emergency (kappa sigma).
     """
     D = ax.dim
     Kf = np.zeros(D)
-    Kf[ax.P], Kf[ax.V] = K_pv[0], K_pv[1]
+    K_axis = np.asarray(K_axis, dtype=float).ravel()
+    if K_axis.size == 2:
+        Kf[ax.P], Kf[ax.V] = K_axis
+    else:
+        Kf[:] = K_axis
     A_cl = ax.A - np.outer(ax.B, Kf)
-    eps = np.asarray(estimation_bound, dtype=float)
     Y = np.zeros((3, D))
     Y[0, ax.V] = 1.0
     Y[1] = Kf
     Y[2, ax.P] = 1.0
     y = np.array([v_er, a_er, r_er])
-    W = np.column_stack([ax.G, -np.outer(ax.B, Kf)])  # gust, estimation error through K
-    wb = np.concatenate([[dist.gust_m_s2], eps])
-    direct = np.zeros((3, 1 + D))
-    direct[1, 1:] = Kf  # the command row sees K eps directly
-    G = robust_invariant_set(A_cl, Y, y, W, wb, direct=direct)
+    As, Qs, X0 = stochastic_system(ax, A_cl, -np.outer(ax.B, Kf), filter_gain, dist)
+    Cs = np.zeros((3, 2 * D + 1))
+    Cs[:, :D] = Y
+    Cs[1, D : 2 * D] = Kf  # the command row sees the estimation error directly
+    Wd = ax.G[:, None] * dist.model_error_m_s2
+    cache_det = [np.zeros(3)]
+    cache_sto = [kappa * _row_std(X0, Cs)]
+    state = {"M": Wd.copy(), "X": X0.copy()}
+
+    def tightening(k: int) -> np.ndarray:
+        while len(cache_det) <= k:
+            cache_det.append(cache_det[-1] + np.abs(Y @ state["M"]).sum(axis=1))
+            state["M"] = A_cl @ state["M"]
+            state["X"] = As @ state["X"] @ As.T + Qs
+            cache_sto.append(np.maximum(cache_sto[-1], kappa * _row_std(state["X"], Cs)))
+        return cache_det[k] + cache_sto[k]
+
+    G = robust_invariant_set(A_cl, Y, y, tightening)
     # largest true speed: for every row, |g_v v| + |g_p| off + |g_extra| extra <= 1
-    off = float(eps[ax.P])
+    off = kappa * float(np.sqrt(max(X0[D + ax.P, D + ax.P], 0.0)))
     ext = np.asarray(extra_bounds, dtype=float)
     gv = np.abs(G[:, ax.V])
     slack = 1.0 - np.abs(G[:, ax.P]) * off
@@ -521,14 +697,17 @@ def validate_robust_xi(
     a_er: float,
     r_er: float,
     dist: Disturbances,
-    estimation_bound: np.ndarray,
+    filter_gain: np.ndarray | None,
     n_samples: int = 1000,
     steps: int = 200,
     seed: int = 0,
 ) -> RobustValidation:
-    """Fly the emergency loop from ``n_samples`` states of Xi_R (its vertices first, then
-    random points inside) under worst-case (bang-bang) and random disturbances within the
-    bounds, and count trajectories that leave (3)(8) or Xi_R itself."""
+    """Fly the emergency loop with its estimator from ``n_samples`` states of Xi_R (its
+    vertices first, then random points inside) under worst-case (constant and bang-bang) and
+    random model errors within their bound, Gaussian gusts and measurement noise, and count
+    trajectories that leave (3)(8) or Xi_R itself. With Gaussian terms an excursion beyond
+    ``kappa`` sigma is possible, so a few violations in many thousands can be right; with
+    bounded terms only, there must be none."""
     from scipy.spatial import HalfspaceIntersection
 
     rng = np.random.default_rng(seed)
@@ -548,31 +727,36 @@ def validate_robust_xi(
         pts.append(cand)
         got += len(cand)
     X0 = np.vstack(pts)
-    eps_b = np.asarray(estimation_bound, dtype=float)
     Kf = rx.K_axis
     A, B, Gg = ax.A, ax.B, ax.G
+    Cm = _measure_matrix(ax)
+    As, _, Xs = stochastic_system(ax, A - np.outer(B, Kf), -np.outer(B, Kf), filter_gain, dist)
+    cov = Xs[D:, D:]  # stationary (eps, w)
+    chol = np.linalg.cholesky(cov + 1e-18 * np.eye(D + 1))
+    phi = dist.gust_pole(ax.period_s)
+    g_drive = dist.gust_std_m_s2 * math.sqrt(max(0.0, 1.0 - phi**2))
+    noise = np.array([dist.position_std_m, dist.velocity_std_m_s])
+    me = dist.model_error_m_s2
     worst = 0.0
     violations = 0
     n_seq = 0
-    kinds = ("plus", "minus", "alternate", "random", "random")
-    for kind in kinds:
+    for kind in ("plus", "minus", "alternate", "random", "random"):
+        m = len(X0)
         X = X0.copy()
-        bad = np.zeros(len(X), dtype=bool)
+        start = rng.normal(size=(m, D + 1)) @ chol.T
+        Xh = X + start[:, :D]
+        gust = start[:, D]
+        bad = np.zeros(m, dtype=bool)
         for k in range(steps):
             if kind == "plus":
-                w = np.full(len(X), dist.gust_m_s2)
-                ep = np.tile(eps_b, (len(X), 1))
+                w = np.full(m, me)
             elif kind == "minus":
-                w = np.full(len(X), -dist.gust_m_s2)
-                ep = -np.tile(eps_b, (len(X), 1))
+                w = np.full(m, -me)
             elif kind == "alternate":
-                sgn = 1.0 if (k // 3) % 2 == 0 else -1.0
-                w = np.full(len(X), sgn * dist.gust_m_s2)
-                ep = sgn * np.tile(eps_b, (len(X), 1))
+                w = np.full(m, me if (k // 3) % 2 == 0 else -me)
             else:
-                w = rng.uniform(-1, 1, len(X)) * dist.gust_m_s2
-                ep = rng.uniform(-1, 1, (len(X), D)) * eps_b
-            u = -((X + ep) @ Kf)
+                w = rng.uniform(-1, 1, m) * me
+            u = -(Xh @ Kf)
             ratio = np.max(
                 np.column_stack(
                     [
@@ -586,7 +770,14 @@ def validate_robust_xi(
             )
             worst = max(worst, float(ratio.max()))
             bad |= ratio > 1.0 + 1e-7
-            X = X @ A.T + np.outer(u, B) + np.outer(w, Gg)
+            X = X @ A.T + np.outer(u, B) + np.outer(w + gust, Gg)
+            gust = phi * gust + rng.normal(size=m) * g_drive
+            pred = Xh @ A.T + np.outer(u, B)
+            if filter_gain is None:
+                Xh = X.copy()
+            else:
+                y = X @ Cm.T + rng.normal(size=(m, 2)) * noise
+                Xh = pred + (y - pred @ Cm.T) @ np.asarray(filter_gain).T
         violations += int(bad.sum())
-        n_seq += len(X)
+        n_seq += m
     return RobustValidation(len(X0), n_seq, violations, worst)

@@ -9,6 +9,18 @@ At time t vehicle i
    the emergency controller g(x, r_e) (18) with r_e = (p(t_e), 0) fixed when the manoeuvre began,
 5. repeats at t+1. It leaves the emergency as soon as P_i(t) is feasible again.
 
+Robust mode (issue 10; :mod:`companion.robust_design`), whenever the scenario's belief is not
+the ideal double integrator or it names disturbances: the vehicle estimates its belief state
+(:class:`companion.estimator.Estimator`), P_i(t) plans with the belief model from the
+*nominal* state ``z`` (the previous plan's ``x_1``) under constraints tightened by the tube,
+and the command is ``u = u_0 + K_t (x_hat - z)``. The measurement never enters P_i(t) while
+the vehicle stays in its tube, so noise or a lag cannot make P_i(t) infeasible at k = 0; the
+shifted plan is feasible at t + Ts because ``z`` follows the planning model exactly. The
+emergency starts only when P_i(t) from ``z`` is infeasible; it ends when P_i(t) from the
+estimate is feasible (with every tightened constraint), after which ``z`` continues from that
+plan: the same test cannot flip back at the next step unless a neighbour changes. Leaving the
+tube (a disturbance beyond its bound) re-anchors ``z`` at the estimate and is counted.
+
 Peers in emergency (logic state 1) are predicted with g from their broadcast r_e (the ELSE branch
 of (16)). A peer whose information is stale (older than the timeout) is not a neighbour any more
 but a worst-case obstacle: the box it can have reached since it was last heard of.
@@ -27,6 +39,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from companion.config import Scenario
+from companion.estimator import Estimator
 from companion.graph import select_neighbours
 from companion.local_problem import (
     LocalInput,
@@ -36,6 +49,7 @@ from companion.local_problem import (
     SolveStatus,
 )
 from companion.recovery import DeadlockRecovery, Directive, RecoverySettings
+from companion.robust_design import RobustDesign, design_robust_cached
 from companion.sets import SetsDesign, design_sets
 
 log = logging.getLogger(__name__)
@@ -88,21 +102,60 @@ class StepResult:
     solve_time_s: float
     next_pos_m: np.ndarray  # (n_axes,) predicted position one period ahead (broadcast)
     stale_peers: tuple[int, ...] = ()
+    # (2 n_axes,) state to broadcast one period ahead: the plan's nominal x_1 (robust mode) or
+    # the predicted estimate in emergency; None outside robust mode (the measured state is sent)
+    next_state: np.ndarray | None = None
     recovery: str = "normal"  # dead-lock recovery directive (companion/recovery.py)
     recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
 
 
 def local_params(
-    scenario: Scenario, design: SetsDesign, peer_velocity_resolution_m_s: float = 0.0
+    scenario: Scenario,
+    design: SetsDesign,
+    peer_velocity_resolution_m_s: float = 0.0,
+    robust: RobustDesign | None = None,
 ) -> LocalProblemParams:
     """Parameters of P_i(t) from a scenario and its off-line design (Sections III, V).
 
     ``peer_velocity_resolution_m_s``: the step of the peers' velocities as received (0 for the
     exact states of ``formation sim``); the right-of-way rule ignores closing speeds below
-    twice that (:func:`companion.local_problem.right_of_way_side`)."""
+    twice that (:func:`companion.local_problem.right_of_way_side`). With an active ``robust``
+    design the belief model, the robust (16c)(16d) rows and the tightened boxes, zones and
+    margins replace the paper's values; no hand-set margin is used then."""
     lim, rhc = scenario.limits, scenario.rhc
     # a vehicle's emergency region plus its own size must stay clear of obstacles
     obstacle_margin = lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m
+    if robust is not None and robust.active:
+        return LocalProblemParams(
+            model=robust.model,
+            horizon=rhc.horizon,
+            v_nominal_m_s=robust.v_nominal_m_s,
+            a_nominal_m_s2=robust.a_nominal_m_s2,
+            v_emergency_m_s=lim.v_emergency_m_s,
+            a_emergency_m_s2=lim.a_emergency_m_s2,
+            xi_v_H=robust.xi_H,
+            xi_v_h=robust.xi_h,
+            zone_half_width_m=robust.zone_half_width_m,
+            obstacle_margin_m=robust.obstacle_margin_m,
+            d_safe_m=rhc.d_safe_m,
+            rho=rhc.rho,
+            w_formation_keeping=rhc.w_formation_keeping,
+            w_formation_flying=rhc.w_formation_flying,
+            w_terminal=rhc.w_terminal,
+            w_input=rhc.w_input,
+            K_emergency=robust.K_emergency,
+            right_of_way=rhc.right_of_way,
+            right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
+            time_limit_s=rhc.time_limit_s,
+            mip_rel_gap=rhc.mip_rel_gap,
+            # a neighbour's prediction may reach into an obstacle margin by what the link's
+            # rounding and its unknown further states (predicted as 0) can hide; its own
+            # P_j(t) keeps the exact row
+            neighbour_obstacle_tolerance_m=min(
+                rhc.neighbour_obstacle_tolerance_m + robust.peer_extra_effect_m,
+                robust.obstacle_margin_m,
+            ),
+        )
     return LocalProblemParams(
         model=design.model,
         horizon=rhc.horizon,
@@ -161,14 +214,26 @@ class VehicleScheme:
         cache: LocalProblemCache | None = None,
         xi_v_tolerance: float = 0.02,
         peer_velocity_resolution_m_s: float = 0.0,
+        robust: RobustDesign | None = None,
     ) -> None:
         self.scenario = scenario
         self.index = index
         self.id = scenario.vehicles[index].id
         self.design = design if design is not None else design_sets(scenario)
-        self.params = local_params(scenario, self.design, peer_velocity_resolution_m_s)
+        self.robust = robust if robust is not None else design_robust_cached(scenario, self.design)
+        active = self.robust.active
+        self.params = local_params(
+            scenario, self.design, peer_velocity_resolution_m_s, self.robust if active else None
+        )
         self.cache = cache if cache is not None else LocalProblemCache(self.params)
         self.n_axes = self.design.model.n_axes
+        # robust mode: the belief state's estimator, the nominal state z, tube re-anchors
+        self.estimator = Estimator(self.robust.filt, self.n_axes) if active else None
+        self._z: np.ndarray | None = None
+        self.tube_resets = 0
+        self.model = self.robust.model if active else self.design.model
+        if active:
+            xi_v_tolerance = 0.0  # the measurement never enters (16c): nothing to project
         self.mode = Mode.NOMINAL
         self.r_e_pos_m: np.ndarray | None = None
         self._prev: LocalResult | None = None
@@ -256,8 +321,23 @@ class VehicleScheme:
         return v
 
     def _emergency_u(self, x: np.ndarray) -> np.ndarray:
+        if self.estimator is not None:  # belief state: the augmented model's LQR (4)
+            r_e = np.zeros(self.model.n_states)
+            r_e[: self.n_axes] = self.r_e_pos_m
+            return -self.robust.K_emergency @ (x - r_e)
         r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
         return self.design.controller.u(x, r_e)
+
+    def _in_tube(self, e: np.ndarray) -> bool:
+        """``e = x_hat - z`` (nx,) inside the tube (every state within its bound)."""
+        tb = self.robust.tube
+        bound = np.concatenate([[tb.e_pos_m, tb.e_vel_m_s], tb.e_extra])
+        E = np.abs(e.reshape(-1, self.n_axes))
+        return bool(np.all(E <= bound[:, None] + 1e-6))
+
+    def _ancillary(self, e: np.ndarray) -> np.ndarray:
+        """Tube feedback ``K_t (x_hat - z)`` per axis, (n_axes,)."""
+        return self.robust.tube.K @ e.reshape(-1, self.n_axes)
 
     def _enter_emergency(self, x: np.ndarray) -> None:
         if self.mode is not Mode.EMERGENCY:
@@ -322,7 +402,11 @@ class VehicleScheme:
         if boxes:
             obstacles = np.concatenate([obstacles, np.stack(boxes)])
         k = len(nbrs)
-        r_e = np.zeros((k, 2 * n))
+        nx = self.params.n_states  # further belief states of a peer are not broadcast: 0
+        r_e = np.zeros((k, nx))
+        x_nb = np.zeros((k, nx))
+        for a, p in enumerate(nbrs):
+            x_nb[a, : 2 * n] = p.x[: 2 * n]
         for a, p in enumerate(nbrs):
             if p.emergency and p.r_e_pos_m is not None:
                 r_e[a, :n] = p.r_e_pos_m[:n]
@@ -330,7 +414,7 @@ class VehicleScheme:
                 r_e[a, :n] = p.x[:n]
         inp = LocalInput(
             x_self=x,
-            x_neighbours=np.array([p.x for p in nbrs]).reshape(k, 2 * n),
+            x_neighbours=x_nb,
             neighbour_emergency=np.array([bool(p.emergency) for p in nbrs], dtype=bool),
             neighbour_r_e=r_e,
             self_id=self.id,
@@ -361,6 +445,8 @@ class VehicleScheme:
         x = np.asarray(x, dtype=float)
         if x.shape != (2 * n,) or not np.all(np.isfinite(x)):
             return self._bad_state(t_s)
+        if self.estimator is not None:
+            return self._step_robust(t_s, x, peers)
         x = np.concatenate([x[:n], self.project_velocity(x[n:])])
         self._last_good_x = x.copy()
         if peers and self.xi_v_tolerance > 0:
@@ -447,6 +533,80 @@ class VehicleScheme:
             recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
         )
 
+    def _step_robust(self, t_s: float, meas: np.ndarray, peers: Sequence[PeerInfo]) -> StepResult:
+        """One period in robust mode (module docstring): estimate, plan from the nominal state,
+        ancillary correction; emergency from the estimate."""
+        n = self.n_axes
+        est = self.estimator
+        xh = est.update(meas)
+        self._last_good_x = xh.copy()
+        directive = None
+        if self.recovery is not None:
+            fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
+            directive = self.recovery.update(t_s, xh[:n], fresh)
+            if directive.kind is Directive.HOLD:
+                self._z = None
+                res = self._hold(t_s, xh, directive, ())
+                res = replace(res, next_state=self.model.step(xh, res.u)[: 2 * n])
+                est.predict(res.u)
+                return res
+        z = self._z
+        x_plan = xh
+        if self.mode is Mode.NOMINAL and z is not None:
+            if self._in_tube(xh - z):
+                x_plan = z
+            else:
+                self.tube_resets += 1  # a disturbance beyond its bound: start again from x_hat
+        inp, nbrs, stale = self.local_input(
+            t_s,
+            x_plan,
+            peers,
+            holders=() if directive is None else directive.holders,
+            waypoint_m=None if directive is None else directive.waypoint_m,
+        )
+        nb_ids = inp.neighbour_ids
+        warm = self._prev if nb_ids == self._prev_neighbours else None
+        res = self.cache.solve(inp, warm_start=warm)
+        self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
+        if res.feasible:
+            reason = StepReason.FEASIBLE
+            if self.mode is Mode.EMERGENCY:
+                log.info("vehicle %d: P_i(t) feasible again at t=%.2f s", self.id, t_s)
+            self.mode, self.r_e_pos_m = Mode.NOMINAL, None
+            u = np.asarray(res.u0, dtype=float) + self._ancillary(xh - x_plan)
+            self._z = np.array(res.states_self[1], dtype=float)
+            nxt = self._z
+        else:
+            reason = {
+                SolveStatus.INFEASIBLE: StepReason.INFEASIBLE,
+                SolveStatus.TIMEOUT: StepReason.TIMEOUT,
+            }.get(res.status, StepReason.SOLVER_ERROR)
+            if self.mode is Mode.NOMINAL:
+                log.info("vehicle %d: %s at t=%.2f s -> emergency stop", self.id, reason.value, t_s)
+            self._enter_emergency(xh)
+            self._z = None
+            u = self._emergency_u(xh)
+            nxt = self.model.step(xh, u)
+        a_er = self.scenario.limits.a_emergency_m_s2
+        u = np.clip(u, -a_er, a_er)
+        est.predict(u)
+        self.counters[reason] += 1
+        return StepResult(
+            t_s=t_s,
+            u=u,
+            mode=self.mode,
+            reason=reason,
+            neighbours=nb_ids,
+            r_e_pos_m=None if self.r_e_pos_m is None else self.r_e_pos_m.copy(),
+            plan=res,
+            solve_time_s=res.stats.solve_time_s,
+            next_pos_m=nxt[:n].copy(),
+            stale_peers=tuple(p.id for p in stale),
+            recovery="normal" if directive is None else directive.kind.value,
+            recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
+            next_state=np.array(nxt[: 2 * n], dtype=float),
+        )
+
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
         """Aim P_i(t) at a waypoint: a static reference at ``wp`` with the own slot at 0 and the
         neighbours' slots such that their aims (and the formation-keeping offsets) are unchanged."""
@@ -478,7 +638,7 @@ class VehicleScheme:
             r_e_pos_m=self.r_e_pos_m.copy(),
             plan=None,
             solve_time_s=0.0,
-            next_pos_m=self.design.model.step(x, u)[:n],
+            next_pos_m=self.model.step(x, u)[:n],
             recovery=directive.kind.value,
             recovery_episodes=self.recovery.episodes,
         )
@@ -494,9 +654,12 @@ class VehicleScheme:
         else:
             self._enter_emergency(x_est)
             u = self._emergency_u(x_est)
-            x_est = self.design.model.step(x_est, u)
+            x_est = self.model.step(x_est, u)
             self._last_good_x = x_est
             pos = x_est[:n].copy()
+            if self.estimator is not None:  # no measurement: the filter only predicts
+                self._z = None
+                self.estimator.predict(u)
         self._prev = None
         return StepResult(
             t_s=t_s,

@@ -197,7 +197,9 @@ def run_team(
         for k in range(nv):
             pr = prev_results[k]
             em = pr is not None and pr.mode is Mode.EMERGENCY
-            bc.append((x[k, : 2 * n].copy(), em, None if pr is None else pr.r_e_pos_m))
+            # robust mode broadcasts the nominal state (what the peer plans from), else the state
+            xb = pr.next_state if pr is not None and pr.next_state is not None else x[k, : 2 * n]
+            bc.append((np.array(xb, dtype=float), em, None if pr is None else pr.r_e_pos_m))
         history.append(bc)
         src = history[max(0, step - s.sim.peer_delay_steps)]
         t_src = max(0, step - s.sim.peer_delay_steps) * ts

@@ -103,8 +103,8 @@ def test_tube_is_zero_for_the_ideal_plant_and_covers_a_lagged_one():
     assert t.zero and t.e_pos_m == 0.0 and t.du_m_s2 == 0.0
     inner = InnerLoop(tau_s=0.1)
     ax = axis_model(0.2, inner)
-    dist = Disturbances(gust_m_s2=0.05)
-    t = design_tube(ax, dist, v_max_m_s=1.5, a_nominal_m_s2=0.61)
+    dist = Disturbances(model_error_m_s2=0.05)
+    t = design_tube(ax, dist, v_max_m_s=1.5, a_nominal_m_s2=0.61, nominal_is_belief=False)
     assert not t.zero and t.e_pos_m > 0
     # fly the ancillary law on the lagged plant along a random nominal plan
     rng = np.random.default_rng(1)
@@ -119,7 +119,7 @@ def test_tube_is_zero_for_the_ideal_plant_and_covers_a_lagged_one():
         if abs(z[1] + 0.2 * v) > 1.5:
             v = -np.sign(z[1]) * 0.61
         u = v + t.K @ (xi - zeta)
-        w = rng.uniform(-1, 1) * dist.gust_m_s2
+        w = rng.uniform(-1, 1) * dist.model_error_m_s2
         xi = ax.A @ xi + ax.B * u + ax.G * w
         zeta_next = ax.A @ zeta + ax.B * v
         z = An @ z + Bn * v
@@ -143,37 +143,41 @@ def _paper_limits():
 def test_robust_xi_without_disturbance_is_the_paper_xi_v():
     d, Kpv, kw, _ = _paper_limits()
     ax = axis_model(0.2, InnerLoop())
-    rx = robust_xi(
-        ax, Kpv, dist=Disturbances(), estimation_bound=np.zeros(2), extra_bounds=np.zeros(0), **kw
-    )
+    rx = robust_xi(ax, Kpv, dist=Disturbances(), filter_gain=None, extra_bounds=np.zeros(0), **kw)
     assert rx.v_max_true_m_s == pytest.approx(float(d.xi_v.box_bound_m_s[0]), rel=1e-6)
 
 
 def test_robust_xi_validation_passes_the_set_and_catches_one_too_large():
     _, Kpv, kw, L = _paper_limits()
     ax = axis_model(0.2, InnerLoop(delay_s=0.08, tau_s=0.03))
-    dist = Disturbances(gust_m_s2=0.1, position_m=0.02, velocity_m_s=0.02)
-    eps = np.array([0.02, 0.02, 0.0, 0.0])
-    rx = robust_xi(
-        ax, Kpv, dist=dist, estimation_bound=eps, extra_bounds=np.full(2, L.a_nominal_m_s2), **kw
-    )
-    ideal = robust_xi(
-        ax,
-        Kpv,
-        dist=Disturbances(),
-        estimation_bound=np.zeros(4),
-        extra_bounds=np.full(2, L.a_nominal_m_s2),
-        **kw,
-    )
+    dist = Disturbances(model_error_m_s2=0.1)
+    ext = np.full(2, L.a_nominal_m_s2)
+    rx = robust_xi(ax, Kpv, dist=dist, filter_gain=None, extra_bounds=ext, **kw)
+    ideal = robust_xi(ax, Kpv, dist=Disturbances(), filter_gain=None, extra_bounds=ext, **kw)
     assert 0 < rx.v_max_true_m_s < ideal.v_max_true_m_s
-    val = validate_robust_xi(rx, ax, dist=dist, estimation_bound=eps, n_samples=1000, **kw)
+    val = validate_robust_xi(rx, ax, dist=dist, filter_gain=None, n_samples=1000, **kw)
     assert val.ok and val.states >= 1000
     too_big = dataclasses.replace(rx, G=rx.G * 0.9)
-    bad = validate_robust_xi(too_big, ax, dist=dist, estimation_bound=eps, n_samples=1000, **kw)
+    bad = validate_robust_xi(too_big, ax, dist=dist, filter_gain=None, n_samples=1000, **kw)
     assert bad.violations > 0
     # the nominal (disturbance-free) set is too large for the disturbed loop
-    bad2 = validate_robust_xi(ideal, ax, dist=dist, estimation_bound=eps, n_samples=1000, **kw)
+    bad2 = validate_robust_xi(ideal, ax, dist=dist, filter_gain=None, n_samples=1000, **kw)
     assert bad2.violations > 0
+
+
+def test_robust_xi_with_noise_and_gust_holds_in_closed_loop_with_the_filter():
+    from companion.estimator import design_filter
+
+    _, Kpv, kw, L = _paper_limits()
+    ax = axis_model(0.2, InnerLoop(tau_s=0.1))
+    dist = Disturbances(
+        gust_std_m_s2=0.05, gust_tau_s=2.0, position_std_m=0.05, velocity_std_m_s=0.02
+    )
+    f = design_filter(ax, 0.05, 0.02, 0.05)
+    rx = robust_xi(ax, Kpv, dist=dist, filter_gain=f.L, extra_bounds=np.full(1, 0.8), **kw)
+    val = validate_robust_xi(rx, ax, dist=dist, filter_gain=f.L, n_samples=1000, **kw)
+    # Gaussian terms at 3 sigma: excursions are possible but rare
+    assert val.violations <= 0.003 * val.sequences
 
 
 def test_robust_xi_refuses_a_disturbance_larger_than_the_limits():
@@ -183,8 +187,34 @@ def test_robust_xi_refuses_a_disturbance_larger_than_the_limits():
         robust_xi(
             ax,
             Kpv,
-            dist=Disturbances(gust_m_s2=0.6),
-            estimation_bound=np.zeros(2),
+            dist=Disturbances(model_error_m_s2=0.6),
+            filter_gain=None,
             extra_bounds=np.zeros(0),
             **kw,
         )
+
+
+def test_tube_with_the_belief_as_nominal_covers_model_error_and_gust_samples():
+    inner = InnerLoop(delay_s=0.08, tau_s=0.2)
+    ax = axis_model(0.2, inner)
+    dist = Disturbances(model_error_m_s2=0.03, gust_std_m_s2=0.05, gust_tau_s=1.0)
+    t = design_tube(ax, dist, v_max_m_s=1.5, a_nominal_m_s2=0.61, kappa=4.0)
+    # nominal = the belief model itself: only the disturbances open the tube
+    t0 = design_tube(ax, Disturbances(), v_max_m_s=1.5, a_nominal_m_s2=0.61)
+    assert t0.zero
+    rng = np.random.default_rng(7)
+    phi = dist.gust_pole(0.2)
+    worst = 0.0
+    for _run in range(20):
+        xi = np.zeros(ax.dim)
+        zeta = np.zeros(ax.dim)
+        g = rng.normal() * dist.gust_std_m_s2
+        for _k in range(300):
+            v = rng.uniform(-0.61, 0.61)
+            u = v + t.K @ (xi - zeta)
+            w = rng.uniform(-1, 1) * dist.model_error_m_s2
+            g = phi * g + rng.normal() * dist.gust_std_m_s2 * np.sqrt(1 - phi**2)
+            xi = ax.A @ xi + ax.B * u + ax.G * (w + g)
+            zeta = ax.A @ zeta + ax.B * v
+            worst = max(worst, abs(xi[0] - zeta[0]))
+    assert 0 < worst <= t.e_pos_m

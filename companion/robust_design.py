@@ -1,0 +1,288 @@
+"""The robust off-line design of a scenario: what replaces Xi, Xi_v and the margins (issue 10).
+
+:func:`design_robust` puts :mod:`companion.robust` and :mod:`companion.estimator` together for a
+scenario's belief (``Scenario.belief``: the inner loop the controller assumes and the
+disturbances it must withstand) and returns every number the on-line scheme uses:
+
+* ``model``: the n-axis belief model (1) with the inner loop's states, in the LinearModel layout
+  (positions, velocities, then each further state for every axis). P_i(t) plans with it.
+* ``K_emergency`` (n, nx): the emergency LQR of that model (same weights as the paper's).
+* ``xi_H``, ``xi_h``: (16c)(16d) over the augmented state: rows on (velocity, further states)
+  such that the true state, anywhere in the tube around the nominal one and with the stop
+  reference at the estimated position, lies in the robust Xi_R. For the double integrator
+  without disturbances this is exactly the paper's Xi_v.
+* tightened nominal boxes: speed ``v_nominal - e_v``; plan input ``min(a_nominal,
+  a_er - du)`` (the ancillary correction uses the headroom between nominal and emergency
+  acceleration, so the command stays within what the vehicle can do); zone half-width
+  ``w + e_p`` and obstacle margin ``m + e_p`` for nominal positions (true positions are
+  within ``e_p`` of them), with ``w`` from :func:`companion.sets.protection_zone` for the
+  robust speed bound and a one-step worst case that includes the disturbance.
+
+With an ideal belief and no disturbance (``active`` False) the scheme runs the paper's design
+unchanged, bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linprog
+
+from companion.config import Scenario
+from companion.emergency import lqr_gain
+from companion.estimator import FilterDesign, design_filter
+from companion.model import LinearModel
+from companion.robust import (
+    AxisModel,
+    Disturbances,
+    InnerLoop,
+    RobustValidation,
+    RobustXi,
+    TubeDesign,
+    axis_model,
+    design_tube,
+    robust_xi,
+    validate_robust_xi,
+)
+from companion.sets import SetComputationError, SetsDesign, protection_zone
+
+__all__ = ["RobustDesign", "design_robust", "design_robust_cached", "full_model"]
+
+
+@dataclass(frozen=True)
+class RobustDesign:
+    """Off-line robust design (module docstring). Shapes: ``K_emergency`` (n, nx),
+    ``xi_H`` (r, nx - n), ``xi_h`` (r,)."""
+
+    active: bool
+    inner: InnerLoop
+    dist: Disturbances
+    kappa: float
+    axis: AxisModel
+    model: LinearModel
+    K_emergency: np.ndarray
+    tube: TubeDesign
+    filt: FilterDesign
+    xi: RobustXi
+    xi_H: np.ndarray
+    xi_h: np.ndarray
+    v_nominal_m_s: float
+    a_nominal_m_s2: float
+    zone_half_width_m: float
+    obstacle_margin_m: float
+    v_max_true_m_s: float
+    peer_extra_effect_m: float = 0.0
+
+    @property
+    def n_axes(self) -> int:
+        return self.model.n_axes
+
+    @property
+    def filter_gain(self) -> np.ndarray | None:
+        return None if self.filt.passthrough else self.filt.L
+
+    def validate(self, scenario: Scenario, n_samples: int = 1000, seed: int = 0):
+        """Worst-case and random disturbance runs of the emergency stop from Xi_R."""
+        lim = scenario.limits
+        return validate_robust_xi(
+            self.xi,
+            self.axis,
+            v_er=lim.v_emergency_m_s,
+            a_er=lim.a_emergency_m_s2,
+            r_er=lim.emergency_box_m,
+            dist=self.dist,
+            filter_gain=self.filter_gain,
+            n_samples=n_samples,
+            seed=seed,
+        )
+
+    def report(self) -> dict:
+        """Figures for ``formation sets`` and the docs (SI)."""
+        return {
+            "active": self.active,
+            "belief": {
+                "delay_s": self.inner.delay_s,
+                "tau_s": self.inner.tau_s,
+                "drag_per_s": self.inner.drag_per_s,
+                "states_per_axis": self.axis.dim,
+            },
+            "disturbances": dict(self.dist.__dict__),
+            "kappa_sigma": self.kappa,
+            "tube": {
+                "position_m": self.tube.e_pos_m,
+                "velocity_m_s": self.tube.e_vel_m_s,
+                "command_m_s2": self.tube.du_m_s2,
+            },
+            "estimation_sigma": [float(x) for x in self.filt.error_sigma],
+            "xi_rows_per_axis": int(self.xi.G.shape[0]),
+            "v_max_true_m_s": self.v_max_true_m_s,
+            "nominal": {
+                "v_m_s": self.v_nominal_m_s,
+                "a_m_s2": self.a_nominal_m_s2,
+                "zone_half_width_m": self.zone_half_width_m,
+                "obstacle_margin_m": self.obstacle_margin_m,
+            },
+            "peer_extra_effect_m": self.peer_extra_effect_m,
+        }
+
+
+def full_model(ax: AxisModel, n_axes: int) -> LinearModel:
+    """The per-axis belief model on ``n_axes`` identical axes, LinearModel layout."""
+    eye = np.eye(n_axes)
+    A = np.kron(ax.A, eye)
+    B = np.kron(ax.B[:, None], eye)
+    name = "double_integrator" if ax.dim == 2 else f"belief_{ax.dim}x{n_axes}"
+    return LinearModel(A, B, ax.period_s, n_axes, name=name)
+
+
+def _expand_rows(Gax: np.ndarray, n: int, D: int) -> np.ndarray:
+    """Per-axis rows on (v, extras) (r, D - 1) to rows on the n-axis non-position states
+    (r n, (D - 1) n) in LinearModel layout."""
+    r = Gax.shape[0]
+    H = np.zeros((r * n, (D - 1) * n))
+    for a in range(n):
+        for s in range(D - 1):
+            H[a * r : (a + 1) * r, s * n + a] = Gax[:, s]
+    return H
+
+
+def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
+    """Robust design of ``scenario`` (its ``belief``) on top of the paper's ``design``.
+
+    Raises
+    ------
+    companion.sets.SetComputationError
+        When no robust Xi exists for the stated disturbances (the message says which bound),
+        or the tightened constraints leave no nominal speed.
+    """
+    s = scenario
+    bel = s.belief
+    inner = InnerLoop(bel.delay_s, bel.tau_s, bel.drag_per_s)
+    dist = Disturbances(
+        gust_std_m_s2=bel.wind_gust_m_s2,
+        gust_tau_s=bel.wind_tau_s,
+        position_std_m=bel.position_noise_m,
+        velocity_std_m_s=bel.velocity_noise_m_s,
+        model_error_m_s2=bel.model_error_m_s2,
+    )
+    kappa = bel.kappa_sigma
+    n = s.model.dimensions
+    lim = s.limits
+    ax = axis_model(s.model.period_s, inner)
+    filt = design_filter(ax, dist.position_std_m, dist.velocity_std_m_s, dist.gust_std_m_s2)
+    gain = None if filt.passthrough else filt.L
+    model = full_model(ax, n)
+    K_ax = lqr_gain(LinearModel(ax.A, ax.B[:, None], ax.period_s, 1), s.emergency).ravel()
+    K_full = np.kron(K_ax[None, :], np.eye(n))
+    tube = design_tube(
+        ax,
+        dist,
+        v_max_m_s=lim.v_nominal_m_s,
+        a_nominal_m_s2=lim.a_nominal_m_s2,
+        filter_gain=gain,
+        kappa=kappa,
+    )
+    a_plan = min(lim.a_nominal_m_s2, lim.a_emergency_m_s2 - tube.du_m_s2)
+    if a_plan <= 0:
+        raise SetComputationError(
+            f"the ancillary correction needs {tube.du_m_s2:.3f} m/s^2, more than the emergency "
+            f"limit {lim.a_emergency_m_s2:.3f} m/s^2 allows: the disturbances are too large"
+        )
+    ext = np.full(len(ax.extra), a_plan + tube.du_m_s2)
+    xi = robust_xi(
+        ax,
+        K_ax,
+        v_er=lim.v_emergency_m_s,
+        a_er=lim.a_emergency_m_s2,
+        r_er=lim.emergency_box_m,
+        dist=dist,
+        filter_gain=gain,
+        extra_bounds=ext,
+        kappa=kappa,
+    )
+    # (16c)(16d) on the nominal (v, extras): |g_v (v + e_v) + g_x (x + e_x)| + |g_p| off <= 1
+    G = xi.G
+    e_rest = np.concatenate([[tube.e_vel_m_s], tube.e_extra])
+    rhs = 1.0 - np.abs(G[:, ax.P]) * xi.position_offset_m - np.abs(G[:, 1:]) @ e_rest
+    if np.any(rhs <= 0):
+        raise SetComputationError("the tube leaves no nominal speed inside the robust Xi")
+    Gn = G[:, 1:] / rhs[:, None]  # per-axis rows on (v, extras), normalized to 1
+    Gn = Gn[np.linalg.norm(Gn, axis=1) > 1e-14]
+    H_ax = np.vstack([Gn, -Gn])
+    h_ax = np.ones(len(H_ax))
+    # largest nominal speed in those rows with the extras in their range (for the zone)
+    D = ax.dim
+    bounds = [(None, None)] + [(-b, b) for b in ext]
+    res = linprog(np.r_[-1.0, np.zeros(D - 2)], A_ub=H_ax, b_ub=h_ax, bounds=bounds, method="highs")
+    v_rows = float(-res.fun) if res.status == 0 else lim.v_nominal_m_s
+    v_nom = lim.v_nominal_m_s - tube.e_vel_m_s
+    if v_nom <= 0:
+        raise SetComputationError("the tube leaves no nominal speed inside the speed box (2)")
+    v_true = min(v_nom, v_rows) + tube.e_vel_m_s
+    zone = protection_zone(v_true, s.model.period_s, lim, s.protection)
+    # a neighbour's worst step also includes the disturbance's acceleration
+    extra_step = 0.5 * (dist.model_error_m_s2 + kappa * dist.gust_std_m_s2) * s.model.period_s**2
+    hw = zone.half_width_m + extra_step
+    margin = lim.emergency_box_m + 0.5 * s.protection.collision_distance_m
+    # a peer's further states (achieved acceleration, commands in force) are not broadcast and
+    # are predicted as 0: over the horizon that moves its predicted position by at most this
+    peer_effect = 0.0
+    if len(ax.extra):
+        Ak = np.eye(D)
+        for _k in range(s.rhc.horizon + 1):
+            peer_effect = max(peer_effect, float(np.abs(Ak[ax.P, list(ax.extra)]) @ ext))
+            Ak = ax.A @ Ak
+    H = _expand_rows(H_ax, n, D)
+    h = np.tile(h_ax, n)
+    for arr in (H, h, K_full):
+        arr.setflags(write=False)
+    active = not (inner.ideal and dist.zero)
+    return RobustDesign(
+        active=active,
+        inner=inner,
+        dist=dist,
+        kappa=kappa,
+        axis=ax,
+        model=model,
+        K_emergency=K_full,
+        tube=tube,
+        filt=filt,
+        xi=xi,
+        xi_H=H,
+        xi_h=h,
+        v_nominal_m_s=v_nom,
+        a_nominal_m_s2=a_plan,
+        zone_half_width_m=hw + tube.e_pos_m,
+        obstacle_margin_m=margin + tube.e_pos_m,
+        v_max_true_m_s=v_true,
+        peer_extra_effect_m=peer_effect,
+    )
+
+
+_CACHE: dict[tuple, RobustDesign] = {}
+
+
+def design_robust_cached(scenario: Scenario, design: SetsDesign) -> RobustDesign:
+    """:func:`design_robust`, cached in-process on everything it depends on."""
+    s = scenario
+    key = (
+        s.model.period_s,
+        s.model.dimensions,
+        s.limits,
+        s.protection,
+        s.emergency,
+        s.belief,
+        design.controller.K.tobytes(),
+    )
+    hit = _CACHE.get(key)
+    if hit is None:
+        hit = _CACHE[key] = design_robust(s, design)
+    return hit
+
+
+def validate_design(
+    rd: RobustDesign, scenario: Scenario, n_samples: int = 1000
+) -> RobustValidation:
+    """Shortcut for :meth:`RobustDesign.validate`."""
+    return rd.validate(scenario, n_samples=n_samples)

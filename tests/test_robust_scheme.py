@@ -1,0 +1,76 @@
+"""The robust scheme (issue 10): plans from the nominal state under tightened constraints.
+
+Each test flies the same disturbed scenario twice: with the robust design (the default: the
+controller believes in the plant and its noise) and with the paper's scheme (``[model] plant =
+"ideal"``: it believes in the exact double integrator). The robust run must do what the
+nominal one cannot.
+"""
+
+import numpy as np
+
+from companion.robust_design import design_robust
+from companion.scheme import VehicleScheme
+from companion.sets import design_sets
+from companion.team import run_team, summarize
+from tests.scenarios import base_dict, parse_scenario
+
+
+def _cruise(speed: float, v0: float, belief_ideal: bool, noise: tuple[float, float]):
+    """One vehicle cruising north with the formation reference at ``speed`` [m/s]."""
+    d = base_dict()
+    d["name"] = "cruise"
+    d["formation"] = {
+        "reference_start": [0.0, 0.0],
+        "reference_velocity": [speed, 0.0],
+        "slots": [[0.0, 0.0]],
+    }
+    d["vehicles"] = [{"id": 1, "position": [0.0, 0.0], "velocity": [v0, 0.0]}]
+    d["sim"].update(
+        duration_s=30.0,
+        seed=3,
+        position_noise=noise[0],
+        velocity_noise=noise[1],
+    )
+    d["rhc"]["time_limit_s"] = 10.0  # never binds: the outcome must not depend on the machine
+    if belief_ideal:
+        d["model"]["plant"] = "ideal"
+    return parse_scenario(d, "<cruise>")
+
+
+def _transitions(run) -> int:
+    m = run.mode[:, 0]
+    return int(np.sum(m[1:] != m[:-1]))
+
+
+def test_noise_near_the_xi_v_boundary_makes_the_paper_scheme_stop_but_not_the_robust_one():
+    noise = (0.05, 0.05)
+    nominal = run_team(_cruise(1.45, 1.45, belief_ideal=True, noise=noise))
+    robust = run_team(_cruise(1.45, 1.45, belief_ideal=False, noise=noise))
+    assert summarize(nominal)["emergency_events"] >= 3  # measured speed outside Xi_v at k = 0
+    s = summarize(robust)
+    assert s["emergency_events"] == 0
+    assert s["time_to_formation_s"] is not None
+
+
+def test_leaving_an_emergency_does_not_flap_at_the_xi_boundary():
+    # the vehicle starts faster than Xi_v allows: it stops, and once P_i(t) is feasible again it
+    # stays nominal; the paper's scheme with the same noise switches back and forth
+    noise = (0.02, 0.04)
+    robust = run_team(_cruise(1.45, 1.75, belief_ideal=False, noise=noise), check=False)
+    nominal = run_team(_cruise(1.45, 1.75, belief_ideal=True, noise=noise), check=False)
+    assert _transitions(robust) <= 2
+    assert _transitions(nominal) > 2
+
+
+def test_the_robust_design_is_inactive_for_the_ideal_plant_and_tightens_otherwise():
+    s = _cruise(1.0, 1.0, belief_ideal=True, noise=(0.0, 0.0))
+    d = design_sets(s)
+    assert not design_robust(s, d).active
+    assert VehicleScheme(s, 0, design=d).estimator is None  # the paper's scheme, bit for bit
+    noisy = _cruise(1.0, 1.0, belief_ideal=False, noise=(0.1, 0.05))
+    rd = design_robust(noisy, design_sets(noisy))
+    assert rd.active
+    assert rd.tube.e_pos_m > 0
+    assert rd.zone_half_width_m > d.zone.half_width_m
+    assert rd.obstacle_margin_m > s.limits.emergency_box_m + 0.5 * s.protection.collision_distance_m
+    assert rd.v_nominal_m_s < s.limits.v_nominal_m_s
