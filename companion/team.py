@@ -20,6 +20,7 @@ import numpy as np
 
 from companion.config import Scenario
 from companion.model import double_integrator, double_integrator_with_lag
+from companion.plant import Plant, PlantParams
 from companion.preflight import preflight
 from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
 from companion.sets import SetsDesign, design_sets
@@ -29,6 +30,7 @@ __all__ = [
     "run_team",
     "step_plant",
     "plant_model",
+    "plant_params_from_scenario",
     "separation_stats",
     "time_to_formation",
     "summarize",
@@ -66,6 +68,19 @@ def plant_model(s: Scenario, substeps: int):
     if s.model.inner_loop_tau_s > 0:
         return double_integrator_with_lag(dt, s.model.inner_loop_tau_s, n)
     return double_integrator(dt, n)
+
+
+def plant_params_from_scenario(s: Scenario) -> PlantParams:
+    """The plant of the scenario's legacy keys: ``[model] inner_loop_tau_s`` as the lag and the
+    ``[sim]`` noise and gust (a white gust redrawn every control period, as before)."""
+    return PlantParams(
+        preset="ideal" if s.model.inner_loop_tau_s == 0 else "legacy-lag",
+        tau_s=s.model.inner_loop_tau_s,
+        position_noise_m=s.sim.position_noise_m,
+        velocity_noise_m_s=s.sim.velocity_noise_m_s,
+        wind_gust_m_s2=s.sim.wind_gust_m_s2,
+        wind_tau_s=0.0,
+    )
 
 
 def step_plant(
@@ -111,6 +126,7 @@ def run_team(
     progress: Callable[[int, int], None] | None = None,
     initial_states: np.ndarray | None = None,
     check: bool = True,
+    plant: PlantParams | None = None,
 ) -> TeamRun:
     """Fly ``scenario`` in-process.
 
@@ -130,6 +146,9 @@ def run_team(
         Override the configured initial states (team frame).
     check : bool
         Refuse a scenario that cannot start safely (:func:`companion.preflight.preflight`).
+    plant : PlantParams, optional
+        What the vehicles really are (:mod:`companion.plant`); default
+        :func:`plant_params_from_scenario` (the legacy ``[model]``/``[sim]`` keys).
 
     Raises
     ------
@@ -145,15 +164,13 @@ def run_team(
     ts = s.model.period_s
     T = int(round((duration_s if duration_s is not None else s.sim.duration_s) / ts))
     rng = np.random.default_rng(s.sim.seed if seed is None else seed)
-    plant = plant_model(s, substeps)
-    ns = plant.n_states
-
-    x = np.zeros((nv, ns))
-    for k, v in enumerate(s.vehicles):
-        x[k, :n] = v.position_m[:n]
-        x[k, n : 2 * n] = v.velocity_m_s[:n]
+    pp = plant if plant is not None else plant_params_from_scenario(s)
+    p0 = np.array([v.position_m[:n] for v in s.vehicles], dtype=float)
+    v0 = np.array([v.velocity_m_s[:n] for v in s.vehicles], dtype=float)
     if initial_states is not None:
-        x[:, : 2 * n] = initial_states
+        p0, v0 = initial_states[:, :n].copy(), initial_states[:, n : 2 * n].copy()
+    truth = Plant(pp, p0, v0, ts / substeps, seed=s.sim.seed if seed is None else seed)
+    x = truth.state()
     down = np.array([v.position_m[2] for v in s.vehicles])  # planar: altitude held
 
     schemes = [VehicleScheme(s, k, design=design) for k in range(nv)]
@@ -188,6 +205,7 @@ def run_team(
     for step in range(T):
         t = step * ts
         t_arr[step] = t
+        x = truth.state()
         for k in range(nv):
             pos[step, k] = full3(x[k, :n], k)
             vel[step, k, :n] = x[k, n : 2 * n]
@@ -231,11 +249,7 @@ def run_team(
                         age_s=age,
                     )
                 )
-            meas = x[i, : 2 * n].copy()
-            if s.sim.position_noise_m > 0:
-                meas[:n] += rng.normal(0, s.sim.position_noise_m, n)
-            if s.sim.velocity_noise_m_s > 0:
-                meas[n:] += rng.normal(0, s.sim.velocity_noise_m_s, n)
+            meas = np.concatenate(truth.measure(rng, i))
             res = schemes[i].step(t, meas, peers)
             step_results.append(res)
 
@@ -258,15 +272,16 @@ def run_team(
                 recovery_starts.append((t, (ids[i],)))
         prev_results = step_results
 
-        # plant: the commanded acceleration, saturated at the physical (emergency) limit
-        x, sub_states = step_plant(
-            plant, x, u_arr[step], a_lim, s.sim.wind_gust_m_s2, rng, substeps
-        )
+        # plant: the commanded acceleration, saturated at the physical (emergency) limit and
+        # held over the period; the gust is drawn once per period
+        truth.update_wind(rng, ts)
+        u_apply = np.clip(u_arr[step], -a_lim, a_lim)
         for sub in range(substeps):
+            truth.step(u_apply)
             idx = step * substeps + sub + 1
-            fine_t[idx] = t + (sub + 1) * plant.period_s
+            fine_t[idx] = t + (sub + 1) * truth.dt_s
             for k in range(nv):
-                fine[idx, k] = full3(sub_states[sub, k, :n], k)
+                fine[idx, k] = full3(truth.p[k], k)
         if progress is not None:
             progress(step + 1, T)
 

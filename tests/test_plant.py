@@ -1,0 +1,186 @@
+"""companion.plant: the plant truth shared by sim and SITL (analytic checks, no fitting)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.model import double_integrator, double_integrator_with_lag
+from companion.plant import PRESETS, Plant, PlantParams, preset
+
+
+def _commands(rng, steps, nv, n):
+    return rng.uniform(-2, 2, (steps, nv, n))
+
+
+def test_ideal_plant_is_exactly_the_double_integrator():
+    rng = np.random.default_rng(3)
+    nv, n, dt = 4, 2, 0.02
+    p0, v0 = rng.normal(size=(nv, n)), rng.normal(size=(nv, n))
+    plant = Plant(PRESETS["ideal"], p0, v0, dt)
+    m = double_integrator(dt, n)
+    x = np.hstack([p0, v0])
+    for u in _commands(rng, 300, nv, n):
+        plant.step(u)
+        x = x @ m.A.T + u @ m.B.T
+        assert np.array_equal(plant.state(), x)
+
+
+def test_lag_only_plant_is_exactly_the_lagged_model():
+    rng = np.random.default_rng(4)
+    nv, n, dt = 3, 3, 0.01
+    plant = Plant(PlantParams(tau_s=0.3), np.zeros((nv, n)), np.zeros((nv, n)), dt)
+    m = double_integrator_with_lag(dt, 0.3, n)
+    x = np.zeros((nv, 3 * n))
+    for u in _commands(rng, 200, nv, n):
+        plant.step(u)
+        x = x @ m.A.T + u @ m.B.T
+        assert np.array_equal(np.hstack([plant.p, plant.v, plant.a]), x)
+
+
+@pytest.mark.parametrize("delay", [0.1, 0.15, 0.237])
+def test_dead_time_shifts_a_step_exactly_also_between_steps(delay):
+    dt, a = 0.05, 1.5
+    plant = Plant(PlantParams(delay_s=delay), np.zeros((1, 1)), np.zeros((1, 1)), dt)
+    for k in range(1, 41):
+        plant.step(np.array([[a]]))
+        t = k * dt
+        te = max(t - delay, 0.0)
+        assert plant.v[0, 0] == pytest.approx(a * te, abs=1e-12)
+        assert plant.p[0, 0] == pytest.approx(0.5 * a * te**2, abs=1e-12)
+
+
+def test_drag_gives_the_first_order_velocity_and_terminal_speed():
+    dt, a, k = 0.01, 1.0, 1.1
+    plant = Plant(PlantParams(drag_per_s=k), np.zeros((1, 2)), np.zeros((1, 2)), dt)
+    for step in range(1, 1001):
+        plant.step(np.array([[a, 0.0]]))
+        t = step * dt
+        assert plant.v[0, 0] == pytest.approx(a / k * (1 - math.exp(-k * t)), abs=1e-12)
+    assert plant.v[0, 0] == pytest.approx(a / k, rel=1e-4)
+
+
+def test_jerk_limit_ramps_the_direct_command():
+    dt = 0.01
+    plant = Plant(PlantParams(jerk_limit_m_s3=5.0), np.zeros((1, 2)), np.zeros((1, 2)), dt)
+    for k in range(1, 31):
+        plant.step(np.array([[1.0, 0.0]]))
+        assert plant.a[0, 0] == pytest.approx(min(5.0 * k * dt, 1.0), abs=1e-12)
+
+
+def test_lean_cap_limits_the_horizontal_norm_only():
+    p = PlantParams(accel_limit_m_s2=2.0)
+    plant = Plant(p, np.zeros((1, 3)), np.zeros((1, 3)), 0.01)
+    plant.step(np.array([[3.0, 4.0, 3.0]]))
+    assert np.linalg.norm(plant.a[0, :2]) == pytest.approx(2.0)
+    assert plant.a[0, 0] / plant.a[0, 1] == pytest.approx(0.75)
+    assert plant.a[0, 2] == pytest.approx(3.0)
+
+
+def _fly(plant, accel, velocity, seconds):
+    out = []
+    for _ in range(int(round(seconds / plant.dt_s))):
+        plant.step(accel, velocity)
+        out.append(plant.v[0, 0])
+    return np.array(out)
+
+
+def test_reference_structure_holds_speed_at_zero_acceleration_and_brakes_on_velocity_zero():
+    p = preset("arducopter-4.5")
+    plant = Plant(p, np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
+    _fly(plant, np.array([[1.0, 0.0]]), None, 4.0)
+    v_after = plant.v[0, 0]
+    assert 3.4 < v_after < 4.0  # jerk ramp and dead time cost a little of the ideal 4 m/s
+    hold = _fly(plant, np.zeros((1, 2)), None, 6.0)
+    assert np.all(np.abs(hold[-300:] - hold[-1]) < 0.02)  # afx = 0: the speed is kept
+    assert hold[-1] > v_after
+    brake = _fly(plant, np.zeros((1, 2)), np.zeros((1, 2)), 6.0)
+    assert abs(brake[-1]) < 0.02
+    decel = -np.diff(brake) / plant.dt_s
+    assert decel.max() < p.accel_limit_m_s2
+    assert np.all(np.abs(brake[-100:]) < 0.1)  # stopped (timing: tests/test_stack_fidelity.py)
+
+
+def test_direct_velocity_loop_holds_speed_against_drag():
+    p = preset("px4-sih-velff")
+    plant = Plant(p, np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
+    v = _fly(plant, np.zeros((1, 2)), np.array([[2.0, 0.0]]), 20.0)
+    assert v[-1] == pytest.approx(2.0, abs=0.05)  # the I term wins against drag
+    acc = _fly(plant, np.array([[0.61, 0.0]]), None, 20.0)  # acceleration only: drag wins
+    assert acc[-1] < 0.61 / p.drag_per_s + 0.01
+
+
+def test_noise_is_seeded_and_within_its_stated_bound():
+    p = PlantParams(position_noise_m=0.1, velocity_noise_m_s=0.05, bound_sigma=2.0)
+    plant = Plant(p, np.zeros((50, 3)), np.zeros((50, 3)), 0.01)
+    b = p.bounds()
+    rng = np.random.default_rng(1)
+    dp, dv = [], []
+    for _ in range(200):
+        pm, vm = plant.measure(rng)
+        dp.append(pm)
+        dv.append(vm)
+    dp, dv = np.abs(np.array(dp)), np.abs(np.array(dv))
+    assert dp.max() == pytest.approx(b["position_noise_m"])  # 2-sigma draws do occur: clipped
+    assert dv.max() == pytest.approx(b["velocity_noise_m_s"])
+    assert 0.08 < np.sqrt(np.mean(dp**2)) < 0.1
+    again = Plant(p, np.zeros((50, 3)), np.zeros((50, 3)), 0.01).measure(np.random.default_rng(1))
+    assert np.array_equal(again[0], np.array(dp[0]) * np.sign(again[0]))
+
+
+def test_measure_of_one_row_draws_like_the_old_sim():
+    p = PlantParams(position_noise_m=0.1, velocity_noise_m_s=0.05)
+    plant = Plant(p, np.ones((3, 2)), np.zeros((3, 2)), 0.01)
+    pm, vm = plant.measure(np.random.default_rng(7), 1)
+    r = np.random.default_rng(7)
+    old_p = 1.0 + r.normal(0, 0.1, 2)
+    old_v = r.normal(0, 0.05, 2)
+    assert pm.shape == (2,)
+    assert np.array_equal(pm, old_p) and np.array_equal(vm, old_v)
+
+
+@pytest.mark.parametrize("tau", [0.0, 2.0])
+def test_wind_stays_within_its_bound(tau):
+    p = PlantParams(wind_gust_m_s2=0.2, wind_tau_s=tau)
+    plant = Plant(p, np.zeros((20, 2)), np.zeros((20, 2)), 0.01)
+    rng = np.random.default_rng(5)
+    w = []
+    for _ in range(3000):
+        plant.update_wind(rng, 0.1)
+        w.append(plant.wind.copy())
+    w = np.abs(np.array(w))
+    assert w.max() <= p.bounds()["wind_gust_m_s2"] + 1e-12
+    assert 0.15 < np.sqrt(np.mean(w**2)) < 0.22
+
+
+def test_altitude_hold_error_within_its_range_and_seeded():
+    p = preset("px4-sih-accel")
+    a = Plant(p, np.zeros((40, 3)), np.zeros((40, 3)), 0.01, seed=2).alt_bias_m
+    b = Plant(p, np.zeros((40, 3)), np.zeros((40, 3)), 0.01, seed=2).alt_bias_m
+    assert np.array_equal(a, b)
+    lo, hi = p.alt_hold_error_m
+    assert np.all((np.abs(a) >= lo) & (np.abs(a) <= hi))
+    assert (a > 0).any() and (a < 0).any()
+    assert p.bounds()["alt_hold_error_m"] == hi
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("tau_s", -0.1), ("delay_s", math.nan), ("accel_limit_m_s2", 0.0), ("structure", "x")],
+)
+def test_bad_params_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        PlantParams(**{field: value})
+
+
+def test_unknown_preset_lists_the_known_ones():
+    with pytest.raises(ValueError, match="arducopter-4.5"):
+        preset("nope")
+
+
+def test_every_preset_has_the_four_stacks():
+    assert {"ideal", "arducopter-4.5", "px4-sih-accel", "px4-sih-velff"} <= set(PRESETS)
+    assert PRESETS["ideal"].is_ideal
+    assert not any(PRESETS[k].is_ideal for k in PRESETS if k != "ideal")
