@@ -119,6 +119,8 @@ _PARAMS = {
     PX4: {
         "COM_OF_LOSS_T": (1.0, False),
         "COM_OBL_RC_ACT": (0, True),
+        "COM_RC_LOSS_T": (0.5, False),
+        "MPC_LAND_SPEED": (0.7, False),
         "COM_DISARM_PRFLT": (10.0, False),
         "COM_DISARM_LAND": (2.0, False),
         "MIS_TAKEOFF_ALT": (2.5, False),
@@ -216,6 +218,7 @@ class Autopilot:
         self.mode = "hold" if self.px4 else "stabilize"
         self.control = "idle"  # idle, hold, brake, setpoint, takeoff, land
         self.failsafe = False
+        self.failsafe_since = 0.0
         self.last_sp_time = -math.inf
         self.last_sp: tuple | None = None  # (frame, mask, pos, vel, acc) in the local frame
         self.active_target: tuple[int, int, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -764,7 +767,8 @@ class Autopilot:
         landed = bool(fleet.landed[i])
         if self.armed:
             if self.control == "takeoff":
-                err = abs(fleet.p[i, 2] - fleet.p_sp[i, 2])
+                # the stack believes it is there when it settles at its hold error
+                err = abs(fleet.p[i, 2] - fleet.p_sp[i, 2] - fleet.plant.alt_bias_m[i])
                 if err < 0.1 and abs(fleet.v[i, 2]) < 0.2:
                     self.control = "hold"
                     if self.px4:
@@ -789,14 +793,29 @@ class Autopilot:
         if self.px4 and self.mode == "offboard":
             loss_t = self.param("COM_OF_LOSS_T")
             if now - self.last_sp_time > loss_t:
+                # COM_OBL_RC_ACT 0: Position mode; without RC its flight task fails and the
+                # vehicle lands in place and disarms (seen on PX4 1.15 SIH), see _px4_failsafe_land
                 log.warning(
-                    "sysid %d: offboard setpoints lost for %.2f s: AUTO.LOITER", self.sysid, loss_t
+                    "sysid %d: offboard setpoints lost for %.2f s: Position mode, no RC: landing",
+                    self.sysid,
+                    loss_t,
                 )
-                self.mode = "hold"
+                self.mode = "posctl"
                 self.failsafe = True
+                self.failsafe_since = now
                 self.counters.failsafes += 1
-                self._statustext("Failsafe: offboard lost, holding", mavlink.MAV_SEVERITY_WARNING)
+                self._statustext(
+                    "Failsafe: offboard lost, no RC: landing", mavlink.MAV_SEVERITY_WARNING
+                )
                 self._do_brake_hold()
+        elif (
+            self.px4
+            and self.failsafe
+            and self.mode == "posctl"
+            and self.control in ("brake", "hold")
+            and now - self.failsafe_since >= self.param("COM_RC_LOSS_T")
+        ):
+            self._start_land()  # mode stays Position; the failsafe flight task descends
         elif (
             not self.px4
             and self.mode == "guided"
@@ -804,9 +823,19 @@ class Autopilot:
             and self.guided_submode in ("vel", "accel")
             and now - self.last_sp_time > self.param("GUID_TIMEOUT")
         ):
+            # ArduCopter zeroes the targets within the same sub-mode (no hold re-init): the
+            # reference brakes from where it is, and stays at velocity zero (still GUIDED)
             log.warning("sysid %d: guided setpoints timed out: braking", self.sysid)
             self.counters.failsafes += 1
-            self._do_brake_hold()
+            self.fleet.brake(self.i, same_submode=True)
+            self.control = "timeout"
+            self.active_target = (
+                mavlink.MAV_FRAME_LOCAL_NED,
+                0x0DC7,
+                np.zeros(3),
+                np.zeros(3),
+                np.zeros(3),
+            )
 
     # ------------------------------------------------------------------ telemetry
     def send_due(self, now: float) -> None:

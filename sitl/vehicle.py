@@ -1,20 +1,19 @@
-"""Vehicle physics of the SITL: the outer-loop model (1) behind a first-order inner-loop lag.
+"""Vehicle physics of the SITL: the emulated autopilot's position loop on top of the plant truth.
 
-All vehicles of a world are integrated together (arrays of shape (n, 3), NED, SI), so that 50
-vehicles at 100 Hz cost a handful of numpy operations per tick. Per axis the state is
-``[p, v, a]`` with the achieved acceleration ``a`` following the commanded one through
-``tau a' = u - a``; it is discretized exactly (matrix exponential, the same as
-:func:`companion.model.double_integrator_with_lag`), so with a piecewise-constant command the
-trajectory equals the model's rollout at the physics rate.
+The airframe and the stack's inner loops are :class:`companion.plant.Plant` (the same physics the
+in-process sim flies): dead time, lag, jerk limit, lean cap, drag, ArduCopter's reference
+tracking, the stack's velocity loop, bounded noise and gusts (``PhysicsParams.plant``; without
+it the legacy knobs below build a "direct" plant, the emulator as it was). All vehicles of a
+world are integrated together (arrays of shape (n, 3), NED, SI).
 
-The command ``u`` comes from one unified per-axis law that covers every setpoint mode of an
-autopilot's position controller (P on position, P on velocity, acceleration feed-forward)::
+The Fleet adds what an autopilot does around the plant: the position loop and its limits::
 
-    v_target = kp_on * Kp (p_sp - p) + v_ff         (clipped to the speed limits)
-    u        = a_ff + kv_on * Kv (v_target - v)       (clipped to the acceleration limits)
+    v_target = kp_on * Kp (p_sp + alt_bias - p) + v_ff     (clipped to the speed limits)
 
-acceleration-only = kp_on = kv_on = 0; velocity = kv_on only; position = both. Each vehicle's
-local frame is its own take-off point (z = 0 is the ground, down positive).
+acceleration-only axes (kp_on = kv_on = 0) give the plant ``a_ff`` alone; velocity and position
+axes give it ``v_target`` with ``a_ff`` as feed-forward (the stack's own velocity loop closes
+it). Ground contact, motors off and frozen vehicles are handled here. Each vehicle's local frame
+is its own take-off point (z = 0 is the ground, down positive).
 Pure: no sockets and no clocks; the caller passes dt. Randomness (wind, noise) is seeded.
 """
 
@@ -25,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
+
+from companion.plant import Plant, PlantParams
 
 __all__ = ["PhysicsParams", "Fleet", "lag_matrices", "GRAVITY_M_S2"]
 
@@ -51,6 +52,11 @@ class PhysicsParams:
         (ArduPilot limits how fast its acceleration target may change); 0 = none.
     delay_s : optional dead time of the command [s], rounded to whole steps; 0 = none.
     With both 0 (the default) the plant is exactly the lagged model (1).
+    plant : the plant truth (:mod:`companion.plant`); when given it replaces ``tau_s``,
+        ``jerk_limit_m_s3``, ``delay_s``, ``accel_limit_xy_m_s2``, ``kv_vel*``, the noise and the
+        wind fields above (the legacy knobs), see :meth:`plant_params`.
+    gust_hold_s : with a white gust (``wind_tau_s == 0``) a new gust is drawn this often (the
+        in-process sim draws one per control period).
     """
 
     dt_s: float = 0.01
@@ -71,6 +77,27 @@ class PhysicsParams:
     seed: int = 0
     jerk_limit_m_s3: float = 0.0  # rate limit on the command (ArduPilot PSC_JERK_XY 5); 0 = none
     delay_s: float = 0.0  # dead time between the command and the lag (ArduPilot ~0.08 s)
+    plant: PlantParams | None = None
+    gust_hold_s: float = 0.2
+
+    def plant_params(self) -> PlantParams:
+        """The plant truth: ``plant``, else one built from the legacy knobs (a "direct" plant
+        with lag, jerk limit, dead time, lean cap, the velocity gain and a gust correlated over
+        ``wind_tau_s``)."""
+        if self.plant is not None:
+            return self.plant
+        return PlantParams(
+            preset="legacy",
+            tau_s=self.tau_s,
+            jerk_limit_m_s3=self.jerk_limit_m_s3,
+            delay_s=self.delay_s,
+            accel_limit_m_s2=self.accel_limit_xy_m_s2,
+            kv_vel_per_s=self.kv_vel,
+            position_noise_m=self.position_noise_m,
+            velocity_noise_m_s=self.velocity_noise_m_s,
+            wind_gust_m_s2=self.wind_gust_m_s2,
+            wind_tau_s=self.wind_tau_s,
+        )
 
 
 def lag_matrices(dt_s: float, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -104,18 +131,24 @@ class Fleet:
     p0, v0 : ndarray, shape (n, 3): initial local positions [m] and velocities [m/s], NED.
 
     Attributes (arrays, shape (n, 3) unless noted; read them, change them through the methods)
-    p, v, a : true position, velocity, achieved acceleration.
+    p, v, a : true position, velocity, achieved acceleration (those of ``plant``).
     p_sp, v_ff, a_ff : setpoint: position, velocity (feed-forward or target), acceleration.
     kp_on, kv_on : 0/1 per axis, which loops are closed.
     motors_on : (n,) bool, thrust available (armed); landed : (n,) bool; frozen : (n,) bool.
+    plant : the :class:`companion.plant.Plant` (alt_bias_m: each stack's altitude hold offset).
     """
 
     def __init__(self, n: int, params: PhysicsParams, p0: np.ndarray, v0: np.ndarray):
         self.n = int(n)
         self.params = params
-        self.p = np.array(p0, dtype=float).reshape(n, 3)
-        self.v = np.array(v0, dtype=float).reshape(n, 3)
-        self.a = np.zeros((n, 3))
+        self.plant_params = params.plant_params()
+        self.plant = Plant(
+            self.plant_params,
+            np.array(p0, dtype=float).reshape(n, 3),
+            np.array(v0, dtype=float).reshape(n, 3),
+            params.dt_s,
+            seed=params.seed,
+        )
         self.p_sp = self.p.copy()
         self.v_ff = self.v.copy()
         self.a_ff = np.zeros((n, 3))
@@ -124,15 +157,35 @@ class Fleet:
         self.motors_on = self.p[:, 2] < -0.05
         self.landed = ~self.motors_on
         self.frozen = np.zeros(n, dtype=bool)
-        self.wind = np.zeros((n, 3))
+        self.same_submode = np.zeros(n, dtype=bool)  # a stack fallback, not a new setpoint type
         self.rng = np.random.default_rng(params.seed)
-        A, B = lag_matrices(params.dt_s, params.tau_s)
-        self._A, self._B = A, B
         self._kp = np.array([params.kp_pos, params.kp_pos, params.kp_pos_z])
-        self._kv = np.array([params.kv_vel, params.kv_vel, params.kv_vel_z])
-        self._u_prev = np.zeros((n, 3))
-        n_delay = int(round(params.delay_s / params.dt_s))
-        self._delay_line = [np.zeros((n, 3)) for _ in range(n_delay)]
+        self._gust_age = math.inf
+
+    # the plant owns the true state
+    @property
+    def p(self) -> np.ndarray:
+        return self.plant.p
+
+    @p.setter
+    def p(self, value: np.ndarray) -> None:
+        self.plant.p = np.asarray(value, dtype=float)
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.plant.v
+
+    @v.setter
+    def v(self, value: np.ndarray) -> None:
+        self.plant.v = np.asarray(value, dtype=float)
+
+    @property
+    def a(self) -> np.ndarray:
+        return self.plant.a
+
+    @property
+    def wind(self) -> np.ndarray:
+        return self.plant.wind
 
     # ------------------------------------------------------------------ setpoints (one vehicle)
     def set_target(
@@ -141,12 +194,14 @@ class Fleet:
         pos: np.ndarray | None = None,
         vel: np.ndarray | None = None,
         acc: np.ndarray | None = None,
+        same_submode: bool = False,
     ) -> None:
         """Per-axis setpoint of vehicle ``i``: NaN entries (or None) mean "not given".
 
         An axis with a position closes both loops (velocity/acceleration as feed-forward); with a
         velocity only, the velocity loop; with an acceleration only, the command is open-loop.
-        An axis with nothing given brakes (velocity zero).
+        An axis with nothing given brakes (velocity zero). ``same_submode``: the stack's own
+        fallback within the current guided sub-mode (no re-initialisation of its reference).
         """
         nan3 = np.full(3, np.nan)
         pos = nan3 if pos is None else np.asarray(pos, dtype=float)
@@ -161,10 +216,11 @@ class Fleet:
         self.a_ff[i] = np.where(has_a, acc, 0.0)
         self.kp_on[i] = has_p.astype(float)
         self.kv_on[i] = (has_p | has_v | nothing).astype(float)
+        self.same_submode[i] = bool(same_submode)
 
-    def brake(self, i: int) -> None:
+    def brake(self, i: int, same_submode: bool = False) -> None:
         """Velocity zero on every axis (brake), no feed-forward."""
-        self.set_target(i, vel=np.zeros(3))
+        self.set_target(i, vel=np.zeros(3), same_submode=same_submode)
 
     def hold_position(self, i: int, pos: np.ndarray | None = None) -> None:
         """Hold ``pos`` (default: the current position)."""
@@ -175,7 +231,10 @@ class Fleet:
         """Advance every non-frozen vehicle by ``params.dt_s``."""
         P = self.params
         dt = P.dt_s
+        plant = self.plant
+        p_old, v_old, a_old = plant.p.copy(), plant.v.copy(), plant.a.copy()
         err = self.p_sp - self.p
+        err[:, 2] += plant.alt_bias_m  # the stack's altitude hold settles off its target
         v_t = self.kp_on * self._kp * err + self.v_ff
         # speed limits of the position loop (only where the position loop is closed)
         sp_xy = np.hypot(v_t[:, 0], v_t[:, 1])
@@ -190,64 +249,46 @@ class Fleet:
             np.clip(v_t[:, 2], -P.climb_rate_m_s, P.descent_rate_m_s),
             v_t[:, 2],
         )
-        u = self.a_ff + self.kv_on * self._kv * (v_t - self.v)
-        # acceleration capability: horizontal norm (lean angle), vertical box
-        u_xy = np.hypot(u[:, 0], u[:, 1])
-        s = np.where(
-            u_xy > P.accel_limit_xy_m_s2, P.accel_limit_xy_m_s2 / np.maximum(u_xy, 1e-9), 1.0
-        )
-        u[:, 0] *= s
-        u[:, 1] *= s
-        np.clip(u[:, 2], -P.accel_limit_z_m_s2, P.accel_limit_z_m_s2, out=u[:, 2])
+        vel = np.where(self.kv_on > 0, v_t, np.nan)
+        acc = self.a_ff.copy()
         # no thrust: free fall in the air, nothing on the ground
         off = ~self.motors_on
         if off.any():
-            u[off] = 0.0
-            u[off, 2] = np.where(self.landed[off], 0.0, GRAVITY_M_S2)
-        if P.jerk_limit_m_s3 > 0:
-            du = P.jerk_limit_m_s3 * dt
-            u = self._u_prev + np.clip(u - self._u_prev, -du, du)
-            self._u_prev = u.copy()
-        if self._delay_line:
-            self._delay_line.append(u)
-            u = self._delay_line.pop(0)
-        A, B = self._A, self._B
-        p, v, a = self.p, self.v, self.a
-        p_new = A[0, 0] * p + A[0, 1] * v + A[0, 2] * a + B[0] * u
-        v_new = A[1, 1] * v + A[1, 2] * a + B[1] * u
-        a_new = A[2, 2] * a + B[2] * u
-        if P.wind_gust_m_s2 > 0:
-            k = math.exp(-dt / P.wind_tau_s)
-            self.wind = k * self.wind + math.sqrt(
-                1 - k * k
-            ) * P.wind_gust_m_s2 * self.rng.standard_normal((self.n, 3))
-            p_new += 0.5 * dt * dt * self.wind
-            v_new += dt * self.wind
+            vel[off] = np.nan
+            acc[off] = 0.0
+            acc[off, 2] = np.where(self.landed[off], 0.0, GRAVITY_M_S2)
+        pp = self.plant_params
+        if pp.wind_gust_m_s2 > 0:
+            self._gust_age += dt
+            if pp.wind_tau_s > 0:
+                plant.update_wind(self.rng, dt)
+            elif self._gust_age >= P.gust_hold_s - 1e-9:
+                plant.update_wind(self.rng, P.gust_hold_s)
+                self._gust_age = 0.0
+        plant.step(acc, None if np.isnan(vel).all() else vel, reinit=~self.same_submode)
+        p_new, v_new, a_new = plant.p, plant.v, plant.a
         # ground contact: z = 0 is the take-off point's ground
         ground = (p_new[:, 2] >= 0.0) & (v_new[:, 2] >= 0.0)
-        ground |= self.landed & (u[:, 2] >= -1e-9)
+        ground |= self.landed & (plant.u[:, 2] >= -1e-9)
         if ground.any():
             p_new[ground, 2] = 0.0
             v_new[ground] = 0.0
             a_new[ground] = 0.0
             p_new[ground, 0:2] = np.where(
-                self.landed[ground, None], p[ground, 0:2], p_new[ground, 0:2]
+                self.landed[ground, None], p_old[ground, 0:2], p_new[ground, 0:2]
             )
+            # forget the stack's inner state on the ground, except while it commands a climb
+            # (its command must get through the dead time to lift off)
+            plant.reset_rows(ground & (plant.u[:, 2] >= -1e-9))
         landed = ground | (self.landed & (p_new[:, 2] > -0.05))
         fr = self.frozen
         if fr.any():
-            p_new[fr], v_new[fr], a_new[fr] = p[fr], v[fr], a[fr]
+            p_new[fr], v_new[fr], a_new[fr] = p_old[fr], v_old[fr], a_old[fr]
             landed[fr] = self.landed[fr]
-        self.p, self.v, self.a = p_new, v_new, a_new
         self.landed = landed
 
     # ------------------------------------------------------------------ reported state
     def measured(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """Reported (p, v) of vehicle ``i``, shapes (3,), with the configured sensor noise."""
-        P = self.params
-        p, v = self.p[i].copy(), self.v[i].copy()
-        if P.position_noise_m > 0:
-            p += P.position_noise_m * self.rng.standard_normal(3)
-        if P.velocity_noise_m_s > 0:
-            v += P.velocity_noise_m_s * self.rng.standard_normal(3)
-        return p, v
+        """Reported (p, v) of vehicle ``i``, shapes (3,), with the configured sensor noise
+        (normal, clipped at the plant's ``bound_sigma``)."""
+        return self.plant.measure(self.rng, i)

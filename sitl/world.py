@@ -16,6 +16,7 @@ delay), :meth:`freeze`, :meth:`kill`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -30,12 +31,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.config import Scenario
+from companion.plant import PlantParams, preset
 from mavlink_bridge.geo import GeoOrigin
 
 from .autopilot import ARDUPILOT, FLAVOURS, PX4, Autopilot
 from .vehicle import GRAVITY_M_S2, Fleet, PhysicsParams
 
-__all__ = ["World", "Endpoint", "PacketFaults", "DEFAULT_BASE_PORT", "DEFAULT_TAU_S", "physics_for"]
+__all__ = [
+    "World",
+    "Endpoint",
+    "PacketFaults",
+    "DEFAULT_BASE_PORT",
+    "DEFAULT_TAU_S",
+    "FLAVOUR_PLANT",
+    "physics_for",
+]
 
 log = logging.getLogger(__name__)
 
@@ -199,25 +209,52 @@ class _Link:
             self.sock.close()
 
 
+FLAVOUR_PLANT = {PX4: "px4-sih-accel", ARDUPILOT: "arducopter-4.5"}  # default fidelity presets
+
+
 def physics_for(
-    scenario: Scenario, flavour: str, tau_s: float | None = None, dt_s: float = 0.01
+    scenario: Scenario,
+    flavour: str,
+    tau_s: float | None = None,
+    dt_s: float = 0.01,
+    plant: PlantParams | str | None = None,
 ) -> PhysicsParams:
-    """Physics parameters for ``scenario`` (lag, wind, noise, seed) and the flavour's limits."""
-    if tau_s is None:
-        tau_s = (
-            scenario.model.inner_loop_tau_s
-            if scenario.model.inner_loop_tau_s > 0
-            else DEFAULT_TAU_S
-        )
+    """Physics parameters for ``scenario`` and the flavour.
+
+    ``plant`` (a PlantParams or a preset name of :data:`companion.plant.PRESETS`) is the truth;
+    by default the flavour's identified stack (:data:`FLAVOUR_PLANT`: ArduCopter 4.5 / PX4 SIH),
+    unless ``tau_s`` is given: then the legacy plant (a first-order lag ``tau_s``, the emulator as
+    it was). The scenario's ``[sim]`` noise and gust are added to a preset that has none (a white
+    gust held for one control period, as the in-process sim draws it).
+    """
     s = scenario.sim
+    if plant is None and tau_s is not None:
+        return PhysicsParams(
+            dt_s=dt_s,
+            tau_s=float(tau_s),
+            accel_limit_xy_m_s2=ACCEL_LIMIT_XY[flavour],
+            wind_gust_m_s2=s.wind_gust_m_s2,
+            position_noise_m=s.position_noise_m,
+            velocity_noise_m_s=s.velocity_noise_m_s,
+            seed=s.seed,
+        )
+    if plant is None:
+        plant = FLAVOUR_PLANT[flavour]
+    pp = preset(plant) if isinstance(plant, str) else plant
+    extra = {}
+    if pp.position_noise_m == 0 and pp.velocity_noise_m_s == 0:
+        extra.update(position_noise_m=s.position_noise_m, velocity_noise_m_s=s.velocity_noise_m_s)
+    if pp.wind_gust_m_s2 == 0 and s.wind_gust_m_s2 > 0:
+        extra.update(wind_gust_m_s2=s.wind_gust_m_s2, wind_tau_s=0.0)
+    if extra:
+        pp = dataclasses.replace(pp, **extra)
     return PhysicsParams(
         dt_s=dt_s,
-        tau_s=float(tau_s),
-        accel_limit_xy_m_s2=ACCEL_LIMIT_XY[flavour],
-        wind_gust_m_s2=s.wind_gust_m_s2,
-        position_noise_m=s.position_noise_m,
-        velocity_noise_m_s=s.velocity_noise_m_s,
+        tau_s=pp.tau_s,
+        accel_limit_xy_m_s2=min(pp.accel_limit_m_s2, 1e9),
         seed=s.seed,
+        plant=pp,
+        gust_hold_s=scenario.model.period_s,
     )
 
 
@@ -233,6 +270,7 @@ class World:
     base_port : default 14540 (px4 scheme) or 5760 (ardupilot scheme).
     n_vehicles : use only the first n vehicles of the scenario.
     physics : PhysicsParams (default :func:`physics_for`); ``tau_s`` overrides its lag only.
+    plant : PlantParams or preset name for :func:`physics_for` (ignored with ``physics``).
     airborne : start in the air at the config position and velocity, armed, cruising at that
         velocity until a client takes over (launcher convenience); default: landed at the
         take-off point, disarmed.
@@ -250,6 +288,7 @@ class World:
         physics: PhysicsParams | None = None,
         tau_s: float | None = None,
         airborne: bool = False,
+        plant: PlantParams | str | None = None,
     ):
         if flavour not in FLAVOURS:
             raise ValueError(f"flavour must be one of {FLAVOURS}, got {flavour!r}")
@@ -262,7 +301,7 @@ class World:
         self.flavour = flavour
         vehicles = scenario.vehicles[: n_vehicles or len(scenario.vehicles)]
         n = len(vehicles)
-        self.physics = physics or physics_for(scenario, flavour, tau_s)
+        self.physics = physics or physics_for(scenario, flavour, tau_s, plant=plant)
         if physics is not None and tau_s is not None:
             self.physics = PhysicsParams(**{**physics.__dict__, "tau_s": tau_s})
         self.dt_s = self.physics.dt_s

@@ -19,9 +19,9 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from companion.config import DEFAULT_CONFIG, load_scenario  # noqa: E402
 from mavlink_bridge.geo import GeoOrigin  # noqa: E402
 from mavlink_bridge.testing import free_port_range
-from sitl.autopilot import APM_MODES, px4_mode  # noqa: E402
+from sitl.autopilot import APM_MODES, PX4_MODES, px4_mode  # noqa: E402
 from sitl.vehicle import PhysicsParams  # noqa: E402
-from sitl.world import World  # noqa: E402
+from sitl.world import DEFAULT_TAU_S, World  # noqa: E402
 
 SCENARIO = load_scenario(DEFAULT_CONFIG)
 OFFBOARD = px4_mode(6)
@@ -89,7 +89,11 @@ class Client:
 
 
 def _world(flavour: str, n: int = 1, **kw) -> World:
+    """A world on the legacy plant (lag DEFAULT_TAU_S) whose physics the protocol tests below
+    model, unless ``plant=`` is given (the identified stacks: tests/test_stack_fidelity.py)."""
     stride = 1 if flavour == "px4" else 10
+    if "plant" not in kw and "physics" not in kw:
+        kw["tau_s"] = DEFAULT_TAU_S
     return World(SCENARIO, flavour, base_port=free_port_range(n, stride), n_vehicles=n, **kw)
 
 
@@ -112,7 +116,9 @@ def _px4_airborne(w, c, alt=3.0):
     assert c.command(mav.MAV_CMD_NAV_TAKEOFF, *[NAN] * 6, w.origins[0].alt_m + alt) == 0
     c.step(6.0)
     p, v = w.state(c.ep.sysid)
-    assert abs(p[2] + alt) < 0.1 and np.linalg.norm(v) < 0.1
+    # the stack's altitude hold settles off its target by its hold error (PX4 SIH: 0.2-0.9 m)
+    band = w.fleet.plant_params.bounds()["alt_hold_error_m"] + 0.1
+    assert abs(p[2] + alt) < band and np.linalg.norm(v) < 0.1
 
 
 def _apm_airborne(w, c, alt=4.0):
@@ -277,10 +283,16 @@ def test_px4_offboard_needs_a_stream_and_is_left_on_stream_loss(px4):
     c.step(0.9)  # the stream stops: within COM_OF_LOSS_T = 1.0 s it is still OFFBOARD
     assert ap.mode == "offboard" and ap.counters.failsafes == 0
     c.step(0.2)
-    assert ap.mode == "hold" and ap.counters.failsafes == 1
-    hb = c.heartbeat(1.0)
-    assert hb.custom_mode == HOLD
+    # PX4 1.15 (COM_OBL_RC_ACT 0, no RC): Position mode, then its flight task fails: it lands
+    assert ap.mode == "posctl" and ap.counters.failsafes == 1
+    hb = c.heartbeat(1.0)  # 1 Hz
+    assert hb.custom_mode == PX4_MODES["posctl"]
     assert hb.system_status == mav.MAV_STATE_CRITICAL
+    z_start = w.state(1)[0][2]
+    c.step(1.5)
+    assert ap.control == "land" and w.state(1)[0][2] > z_start + 0.5  # descending
+    c.step(-z_start / 0.7 + 4.0)  # MPC_LAND_SPEED 0.7 m/s, then COM_DISARM_LAND 2 s
+    assert w.fleet.landed[0] and not ap.armed
     assert w.autopilots[0].counters.failsafes == 1
 
 
@@ -356,7 +368,7 @@ def test_ardupilot_ignores_setpoints_outside_guided_and_times_out_after_guid_tim
     v_hold = w.state(1)[1][0]
     assert v_hold - v_last == pytest.approx(2.8, abs=0.1)  # last target kept for GUID_TIMEOUT
     c.step(0.4)
-    assert w.autopilots[0].control in ("brake", "hold")
+    assert w.autopilots[0].control == "timeout"  # velocity zero within GUIDED's sub-mode
     c.step(6.0)
     assert np.linalg.norm(w.state(1)[1]) < 0.05  # braked to a hover
     assert c.heartbeat().custom_mode == APM_MODES["guided"]  # still GUIDED

@@ -45,10 +45,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--base-port", type=int, default=None)
     p.add_argument("--vehicles", type=int, default=None, help="use only the first N vehicles")
     p.add_argument(
-        "--tau", type=float, default=None, help="inner-loop lag [s] (default: config or 0.1)"
+        "--plant",
+        default=None,
+        help="plant truth: a preset of companion/plant.py (ideal, arducopter-4.5, px4-sih-accel, "
+        "px4-sih-velff) or 'legacy' (a first-order lag --tau, else the config's or 0.1 s); "
+        "default: the flavour's identified stack, or legacy when --tau/--jerk/--delay is given",
     )
-    p.add_argument("--jerk", type=float, default=0.0, help="command jerk limit [m/s^3] (0 = none)")
-    p.add_argument("--delay", type=float, default=0.0, help="command dead time [s] (0 = none)")
+    p.add_argument(
+        "--tau", type=float, default=None, help="legacy plant: inner-loop lag [s] (config or 0.1)"
+    )
+    p.add_argument(
+        "--jerk", type=float, default=None, help="legacy plant: jerk limit [m/s^3] (0 = none)"
+    )
+    p.add_argument("--delay", type=float, default=None, help="legacy plant: dead time [s]")
     p.add_argument("--airborne", action="store_true", help="start in the air at the config state")
     p.add_argument(
         "--duration", type=float, default=None, help="stop after this much simulated time [s]"
@@ -67,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     import dataclasses
 
     from companion.config import DEFAULT_CONFIG, ConfigError, load_scenario
-    from sitl.world import World, physics_for
+    from companion.plant import PRESETS
+    from sitl.world import DEFAULT_TAU_S, FLAVOUR_PLANT, World, physics_for
 
     try:
         scenario = load_scenario(args.config or DEFAULT_CONFIG)
@@ -77,6 +87,29 @@ def main(argv: list[str] | None = None) -> int:
     if not args.speedup > 0 or math.isnan(args.speedup):
         print("formation sitl: --speedup must be > 0", file=sys.stderr)
         return 2
+    legacy_knobs = any(x is not None for x in (args.tau, args.jerk, args.delay))
+    plant = args.plant or ("legacy" if legacy_knobs else FLAVOUR_PLANT[args.flavour])
+    if plant != "legacy" and plant not in PRESETS:
+        print(
+            f"formation sitl: --plant: unknown plant {plant!r}; expected legacy or one of "
+            f"{', '.join(sorted(PRESETS))}",
+            file=sys.stderr,
+        )
+        return 2
+    if plant != "legacy" and legacy_knobs:
+        print("formation sitl: --tau/--jerk/--delay need --plant legacy", file=sys.stderr)
+        return 2
+    if plant == "legacy":
+        tau = args.tau
+        if tau is None:
+            tau = scenario.model.inner_loop_tau_s or None  # None: the default lag
+        physics = dataclasses.replace(
+            physics_for(scenario, args.flavour, tau if tau is not None else DEFAULT_TAU_S),
+            jerk_limit_m_s3=args.jerk or 0.0,
+            delay_s=args.delay or 0.0,
+        )
+    else:
+        physics = physics_for(scenario, args.flavour, plant=plant)
     try:
         world = World(
             scenario,
@@ -85,11 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             link=args.link,
             base_port=args.base_port,
             n_vehicles=args.vehicles,
-            physics=dataclasses.replace(
-                physics_for(scenario, args.flavour, args.tau),
-                jerk_limit_m_s3=args.jerk,
-                delay_s=args.delay,
-            ),
+            physics=physics,
             airborne=args.airborne,
         )
     except OSError as e:
@@ -104,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     print(
         f"sitl: {scenario.name}: {world.n} vehicles, flavour {args.flavour}, "
-        f"speedup {args.speedup:g}, tau {world.physics.tau_s:g} s"
+        f"speedup {args.speedup:g}, plant {plant} (tau {world.fleet.plant_params.tau_s:g} s)"
     )
     for ep in world.endpoints:
         print(endpoint_line(ep))
