@@ -360,7 +360,10 @@ class VehicleScheme:
         if not peers:
             return []
         # one array test for all peers (PeerInfo.x is (2 n_axes,) by contract)
-        finite = np.isfinite(np.array([p.x for p in peers], dtype=float)).all(axis=1)
+        try:
+            finite = np.isfinite(np.array([p.x for p in peers], dtype=float)).all(axis=1)
+        except ValueError:  # states of different lengths (a peer that sends its belief state)
+            finite = [bool(np.all(np.isfinite(np.asarray(p.x, dtype=float)))) for p in peers]
         return [
             p for p, ok in zip(peers, finite, strict=True) if ok and p.id != self.id and not p.stale
         ]
@@ -406,7 +409,8 @@ class VehicleScheme:
         r_e = np.zeros((k, nx))
         x_nb = np.zeros((k, nx))
         for a, p in enumerate(nbrs):
-            x_nb[a, : 2 * n] = p.x[: 2 * n]
+            m = min(len(p.x), nx)
+            x_nb[a, :m] = p.x[:m]
         for a, p in enumerate(nbrs):
             if p.emergency and p.r_e_pos_m is not None:
                 r_e[a, :n] = p.r_e_pos_m[:n]
@@ -604,7 +608,7 @@ class VehicleScheme:
             stale_peers=tuple(p.id for p in stale),
             recovery="normal" if directive is None else directive.kind.value,
             recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
-            next_state=np.array(nxt[: 2 * n], dtype=float),
+            next_state=np.array(nxt, dtype=float),
         )
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:

@@ -71,16 +71,28 @@ def plant_model(s: Scenario, substeps: int):
 
 
 def plant_params_from_scenario(s: Scenario) -> PlantParams:
-    """The plant of the scenario's legacy keys: ``[model] inner_loop_tau_s`` as the lag and the
-    ``[sim]`` noise and gust (a white gust redrawn every control period, as before)."""
-    return PlantParams(
-        preset="ideal" if s.model.inner_loop_tau_s == 0 else "legacy-lag",
-        tau_s=s.model.inner_loop_tau_s,
-        position_noise_m=s.sim.position_noise_m,
-        velocity_noise_m_s=s.sim.velocity_noise_m_s,
-        wind_gust_m_s2=s.sim.wind_gust_m_s2,
-        wind_tau_s=0.0,
+    """The plant of the scenario: its ``[plant]`` preset with the section's overrides (older
+    files: ``[model] inner_loop_tau_s`` as the lag and the ``[sim]`` noise and gust, a white
+    gust redrawn every control period, as before)."""
+    from companion.plant import PRESETS
+
+    cfg = s.plant
+    base = PRESETS.get(cfg.preset, PRESETS["ideal"])
+    shared = (
+        "delay_s",
+        "tau_s",
+        "jerk_limit_m_s3",
+        "drag_per_s",
+        "accel_limit_m_s2",
+        "wind_gust_m_s2",
+        "wind_tau_s",
+        "position_noise_m",
+        "velocity_noise_m_s",
     )
+    name = cfg.preset
+    if name == "ideal" and cfg.tau_s > 0:
+        name = "legacy-lag"
+    return base.with_(preset=name, **{f: getattr(cfg, f) for f in shared})
 
 
 def step_plant(
@@ -240,7 +252,7 @@ def run_team(
                 t_rx, xj, em, rej = last_rx[i][j]
                 age = t - t_rx
                 xj = xj.copy()
-                xj[:n] += xj[n:] * age  # dead-reckon by constant velocity over its age
+                xj[:n] += xj[n : 2 * n] * age  # dead-reckon by constant velocity over its age
                 peers.append(
                     PeerInfo(
                         id=ids[j],

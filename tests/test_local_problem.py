@@ -531,7 +531,10 @@ def test_time_limit_does_not_grow_over_solves():
 def test_warm_start_with_every_binary_pruned_never_times_out_later():
     """Regression: a far neighbour in emergency prunes every binary; warm-started solves of such
     an instance must keep solving after the solver clock has passed the time limit."""
-    params = dataclasses.replace(PARAMS, time_limit_s=0.01)
+    # the limit is 50 times what the LP needs on an idle machine, so that a busy machine still
+    # solves each run within it; the accumulated clock passes it after enough solves
+    limit = 0.05
+    params = dataclasses.replace(PARAMS, time_limit_s=limit)
     prob = LocalProblem(params, 1, 0)
     inp = make_input([4.6, 4.9, 0.6, 1.1], [[9.3, -0.2, -0.3, -0.2]], slot_self=(14.0, 0.0))
     inp = dataclasses.replace(
@@ -541,8 +544,13 @@ def test_warm_start_with_every_binary_pruned_never_times_out_later():
     )
     first = prob.solve(inp)
     assert first.feasible and first.stats.n_binaries_free == 0
-    statuses = [prob.solve(inp, warm_start=first).status for _ in range(300)]
-    assert prob.h.getRunTime() > 0.01  # the accumulated clock is past the limit
+    statuses = []
+    for _ in range(20000):
+        statuses.append(prob.solve(inp, warm_start=first).status)
+        if prob.h.getRunTime() > 2 * limit:
+            break
+    statuses += [prob.solve(inp, warm_start=first).status for _ in range(50)]
+    assert prob.h.getRunTime() > limit  # the accumulated clock is past the limit
     assert all(st is SolveStatus.OPTIMAL for st in statuses), statuses[-5:]
 
 

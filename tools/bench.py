@@ -78,6 +78,11 @@ def _sections(quick: bool):
 
         return bench_report(quick=quick)
 
+    def robustness():
+        from tools.bench_robustness import bench_robustness
+
+        return bench_robustness(quick=quick)
+
     return [
         ("sets", sets),
         ("milp", milp),
@@ -87,6 +92,7 @@ def _sections(quick: bool):
         ("companion", companion),
         ("bridge", bridge),
         ("report", report),
+        ("robustness", robustness),
     ]
 
 

@@ -209,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (SI)")
     ap.add_argument("--plot", metavar="FILE", help="write Fig. 1 (PNG) to FILE")
     ap.add_argument("--tune", action="store_true", help="search the LQR weights first")
+    ap.add_argument(
+        "--samples", type=int, default=1000, help="states for the robust set's validation"
+    )
     args = ap.parse_args(argv)
     try:
         scenario = load_scenario(args.config)
@@ -223,14 +226,90 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.plot:
         plot_fig1(design, args.plot)
+    robust, rval, rerr = _robust(scenario, design, args.samples)
     if args.json:
-        print(json.dumps(summary(design, tuned)))
+        out = summary(design, tuned)
+        out["robust"] = robust_summary(robust, rval, rerr)
+        print(json.dumps(out))
     else:
         print(_human(design, scenario.length_unit, scenario.unit_scale, args.config, tuned))
+        print(_human_robust(robust, rval, rerr))
         if args.plot:
             print(f"Fig. 1 written to {args.plot}")
     assert design.validation is not None
-    return 0 if design.validation.ok else 1
+    ok = design.validation.ok and rerr is None and (rval is None or _robust_ok(rval, robust))
+    return 0 if ok else 1
+
+
+def _robust(scenario, design: SetsDesign, samples: int):
+    """The robust design and its validation (None when the belief is ideal and undisturbed)."""
+    from companion.robust_design import design_robust
+    from companion.sets import SetComputationError
+
+    try:
+        rd = design_robust(scenario, design)
+    except SetComputationError as e:
+        return None, None, str(e)
+    if not rd.active:
+        return rd, None, None
+    return rd, rd.validate(scenario, n_samples=samples), None
+
+
+def _robust_ok(val, rd) -> bool:
+    """Bounded terms only: no violation at all; with Gaussian terms (kappa sigma) at most the
+    two-sided tail of kappa sigma per trajectory."""
+    from math import erfc, sqrt
+
+    gaussian = (
+        rd.dist.gust_std_m_s2 > 0 or rd.dist.position_std_m > 0 or (rd.dist.velocity_std_m_s > 0)
+    )
+    if not gaussian:
+        return val.violations == 0
+    return val.violations <= max(1, erfc(rd.kappa / sqrt(2)) * val.sequences)
+
+
+def robust_summary(rd, val, err) -> dict:
+    if err is not None:
+        return {"error": err}
+    out = rd.report()
+    if val is not None:
+        out["validation"] = {
+            "states": val.states,
+            "sequences": val.sequences,
+            "violations": val.violations,
+            "worst_ratio": val.worst,
+            "ok": _robust_ok(val, rd),
+        }
+    return out
+
+
+def _human_robust(rd, val, err) -> str:
+    if err is not None:
+        return f"\nRobust design: NONE EXISTS: {err}"
+    if not rd.active:
+        return (
+            "\nRobust design: belief is the ideal double integrator, no disturbance: the sets above"
+        )
+    r = rd.report()
+    lines = [
+        "",
+        "Robust design (belief: delay {delay_s:g} s, lag {tau_s:g} s, drag {drag_per_s:g} /s; "
+        "{states_per_axis} states per axis)".format(**r["belief"]),
+        f"  tube (kappa {rd.kappa:g} sigma): position {rd.tube.e_pos_m:.3f} m, velocity "
+        f"{rd.tube.e_vel_m_s:.3f} m/s, command {rd.tube.du_m_s2:.3f} m/s^2",
+        f"  robust Xi: {rd.xi.G.shape[0]} rows per axis over (p, v, further states); largest "
+        f"true speed {rd.v_max_true_m_s:.3f} m/s",
+        f"  nominal: |v| <= {rd.v_nominal_m_s:.3f} m/s, |u| <= {rd.a_nominal_m_s2:.3f} m/s^2, "
+        f"zone half-width {rd.zone_half_width_m:.3f} m, obstacle margin "
+        f"{rd.obstacle_margin_m:.3f} m",
+    ]
+    if val is not None:
+        lines.append(
+            f"  validation: {val.states} states x {val.sequences // max(val.states, 1)} "
+            f"disturbance sequences, {val.violations} violations (worst ratio {val.worst:.3f}): "
+            + ("ok" if _robust_ok(val, rd) else "FAILED")
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

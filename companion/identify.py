@@ -1,0 +1,111 @@
+"""Identify the controller's belief of a plant preset: delay, lag, drag and the model error.
+
+A stack's closed loop is not always the belief model's structure: ArduCopter integrates
+acceleration setpoints into a jerk-limited reference that its own PID tracks
+(:mod:`companion.plant`, structure "reference"). Its step response shows a 0.08 s dead time and
+a 0.03 s lag, but in flight the commanded-to-measured acceleration looks like a 0.2 s lag. The
+belief that P_i(t) plans with must be the *flight* behaviour, and whatever it still gets wrong
+becomes a bounded model error in the tube (:mod:`companion.robust`).
+
+:func:`identify_belief` flies the plant preset at the control period with plan-like commands
+(a seeded random walk of waypoints tracked by a PD law within the nominal acceleration), fits
+``(delay_s, tau_s, drag_per_s)`` of :func:`companion.robust.axis_model` by least squares on the
+velocity response (the belief simulated from the plant's measured positions and velocities
+every period, its further states carried over), and reports the largest per-period
+acceleration residual as ``model_error_m_s2``. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from companion.plant import Plant, PlantParams
+from companion.robust import InnerLoop, axis_model
+
+__all__ = ["BeliefFit", "identify_belief", "flight_record"]
+
+
+@dataclass(frozen=True)
+class BeliefFit:
+    """``inner`` the fitted belief; ``model_error_m_s2`` the largest per-period acceleration
+    residual; ``rms_m_s2`` its RMS; ``periods`` how many periods were fitted."""
+
+    inner: InnerLoop
+    model_error_m_s2: float
+    rms_m_s2: float
+    periods: int
+
+
+def flight_record(
+    params: PlantParams,
+    period_s: float,
+    a_max_m_s2: float,
+    periods: int = 1500,
+    substeps: int = 10,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Commands (T,), positions and velocities (T + 1,) of one axis under plan-like commands."""
+    rng = np.random.default_rng(seed)
+    quiet = params.with_(position_noise_m=0.0, velocity_noise_m_s=0.0, wind_gust_m_s2=0.0)
+    plant = Plant(quiet, np.zeros((1, 2)), np.zeros((1, 2)), period_s / substeps, seed=seed)
+    cmd = np.zeros(periods)
+    P = np.zeros(periods + 1)
+    V = np.zeros(periods + 1)
+    goal = 0.0
+    for k in range(periods):
+        if k % 15 == 0:
+            goal = P[k] + rng.uniform(-4.0, 4.0)
+        u = float(np.clip(0.4 * (goal - P[k]) - 1.0 * V[k], -a_max_m_s2, a_max_m_s2))
+        cmd[k] = u
+        for _ in range(substeps):
+            plant.step(np.array([[u, 0.0]]))
+        P[k + 1], V[k + 1] = plant.p[0, 0], plant.v[0, 0]
+    return cmd, P, V
+
+
+def _residuals(theta: np.ndarray, period_s: float, cmd, P, V) -> np.ndarray:
+    """Per-period acceleration residual of the belief ``theta = (delay, tau, drag)``: the belief
+    steps from the plant's (p, v) with its own further states."""
+    inner = InnerLoop(*[max(0.0, float(t)) for t in theta])
+    ax = axis_model(period_s, inner)
+    xi = np.zeros(ax.dim)
+    res = np.empty(len(cmd))
+    for k, u in enumerate(cmd):
+        xi[0], xi[1] = P[k], V[k]
+        nxt = ax.A @ xi + ax.B * u
+        res[k] = (V[k + 1] - nxt[1]) / period_s
+        xi = nxt
+    return res
+
+
+def identify_belief(
+    params: PlantParams, period_s: float, a_max_m_s2: float, seed: int = 0
+) -> BeliefFit:
+    """Fit the belief of ``params`` at ``period_s`` (module docstring)."""
+    if params.is_ideal:
+        return BeliefFit(InnerLoop(), 0.0, 0.0, 0)
+    cmd, P, V = flight_record(params, period_s, a_max_m_s2, seed=seed)
+    warm = 50  # let the structure's states settle
+
+    def cost(theta):
+        r = _residuals(theta, period_s, cmd, P, V)[warm:]
+        return float(np.mean(r**2))
+
+    starts = [
+        (params.delay_s, params.tau_s, params.drag_per_s),
+        (params.delay_s, 0.2, params.drag_per_s),
+        (0.0, 0.1, 0.0),
+    ]
+    best = None
+    for x0 in starts:
+        r = minimize(cost, np.array(x0, dtype=float), method="Nelder-Mead",
+                     options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600})
+        if best is None or r.fun < best.fun:
+            best = r
+    theta = np.maximum(best.x, 0.0)
+    r = _residuals(theta, period_s, cmd, P, V)[warm:]
+    inner = InnerLoop(*[round(float(t), 4) for t in theta])
+    return BeliefFit(inner, float(np.max(np.abs(r))), float(np.sqrt(np.mean(r**2))), len(r))
