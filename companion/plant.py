@@ -7,7 +7,7 @@ elsewhere (``[model]``); this module is the truth it does not see exactly.
 Per vehicle and axis (arrays of shape (nv, n_axes), SI, NED; axes 0 and 1 are horizontal)::
 
     command --> [structure] --> u --> lean cap --> dead time d --> lag tau --> a
-    p' = v,   v' = a - drag v + w          (w: wind gust, bypasses the lag)
+    p' = v,   v' = a - drag v - c |v_h| v_h + w      (w: wind gust, bypasses the lag)
 
 ``structure`` is where the stacks differ:
 
@@ -63,6 +63,7 @@ from companion.model import double_integrator, double_integrator_with_lag
 __all__ = ["PlantParams", "Plant", "PRESETS", "preset", "core_matrices"]
 
 STRUCTURES = ("direct", "reference")
+SETPOINT_MODES = ("accel", "velocity_ff")
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,9 @@ class PlantParams:
     jerk_limit_m_s3 : rate limit of the acceleration target (horizontal norm, z separately)
         [m/s^3]; 0 = none. In "reference" it shapes ``a_r``; in "direct" the command.
     accel_limit_m_s2 : lean cap, horizontal norm of the command [m/s^2]; inf = none.
-    drag_per_s : linear drag ``v' = a - drag v`` [1/s] (PX4 SIH); 0 = none.
+    drag_per_s : linear drag ``v' = a - drag v`` [1/s]; 0 = none.
+    drag_quad_per_m : quadratic drag ``v' = a - c |v_h| v_h`` on the horizontal velocity [1/m]
+        (applied like the gust, explicitly over each step); 0 = none.
     kp_pos_per_s : position gain of the "reference" tracking loop [1/s].
     kv_vel_per_s : velocity-loop P gain [1/s] (velocity setpoints; "reference" tracking).
     ki_vel_per_s2 : velocity-loop I gain [1/s^2].
@@ -89,6 +92,9 @@ class PlantParams:
     position_noise_m, velocity_noise_m_s : std of the measurement noise, per axis.
     wind_gust_m_s2 : std of the gust acceleration, per axis; wind_tau_s its correlation time [s].
     bound_sigma : every random draw is clipped at this many standard deviations.
+    setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
+        setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
+        The physics is the same; the sim (:func:`companion.team.run_team`) flies this mode.
     """
 
     preset: str = "ideal"
@@ -98,6 +104,7 @@ class PlantParams:
     jerk_limit_m_s3: float = 0.0
     accel_limit_m_s2: float = math.inf
     drag_per_s: float = 0.0
+    drag_quad_per_m: float = 0.0
     kp_pos_per_s: float = 1.0
     kv_vel_per_s: float = 2.0
     ki_vel_per_s2: float = 0.0
@@ -109,15 +116,19 @@ class PlantParams:
     wind_gust_m_s2: float = 0.0
     wind_tau_s: float = 0.0
     bound_sigma: float = 3.0
+    setpoint_mode: str = "accel"
 
     def __post_init__(self) -> None:
         if self.structure not in STRUCTURES:
             raise ValueError(f"PlantParams.structure: expected one of {STRUCTURES}")
+        if self.setpoint_mode not in SETPOINT_MODES:
+            raise ValueError(f"PlantParams.setpoint_mode: expected one of {SETPOINT_MODES}")
         for name in (
             "delay_s",
             "tau_s",
             "jerk_limit_m_s3",
             "drag_per_s",
+            "drag_quad_per_m",
             "kp_pos_per_s",
             "kv_vel_per_s",
             "ki_vel_per_s2",
@@ -151,6 +162,7 @@ class PlantParams:
             and self.tau_s == 0
             and self.jerk_limit_m_s3 == 0
             and self.drag_per_s == 0
+            and self.drag_quad_per_m == 0
             and math.isinf(self.accel_limit_m_s2)
             and self.climb_bias_m_s2 == 0
         )
@@ -176,27 +188,34 @@ PRESETS: dict[str, PlantParams] = {
     "arducopter-4.5": PlantParams(
         preset="arducopter-4.5",
         structure="reference",
-        delay_s=0.08,
-        tau_s=0.03,
-        jerk_limit_m_s3=5.0,
-        accel_limit_m_s2=9.80665 * math.tan(math.radians(30.0)),
-        kp_pos_per_s=1.0,
-        kv_vel_per_s=2.0,
-        ki_vel_per_s2=1.0,
-        brake_accel_m_s2=2.5,
+        delay_s=0.0,
+        tau_s=0.102,
+        jerk_limit_m_s3=5.29,
+        accel_limit_m_s2=9.80665 * math.tan(math.radians(30.0)),  # ANGLE_MAX 30 deg
+        drag_per_s=0.224,
+        drag_quad_per_m=0.0337,
+        kp_pos_per_s=0.656,
+        kv_vel_per_s=2.25,
+        ki_vel_per_s2=1.61,
+        brake_accel_m_s2=2.47,
     ),
     "px4-sih-accel": PlantParams(
         preset="px4-sih-accel",
-        delay_s=0.15,
-        tau_s=0.05,
-        drag_per_s=1.1,
-        kv_vel_per_s=1.8,
-        ki_vel_per_s2=0.4,
+        delay_s=0.120,
+        tau_s=0.0336,
+        drag_per_s=0.118,
+        drag_quad_per_m=0.572,
+        kv_vel_per_s=1.84,
+        ki_vel_per_s2=0.040,
         accel_limit_m_s2=9.80665 * math.tan(math.radians(45.0)),
         alt_hold_error_m=(0.2, 0.9),
+        climb_bias_m_s2=-0.05,
     ),
 }
-PRESETS["px4-sih-velff"] = PRESETS["px4-sih-accel"].with_(preset="px4-sih-velff")
+# the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
+PRESETS["px4-sih-velff"] = PRESETS["px4-sih-accel"].with_(
+    preset="px4-sih-velff", setpoint_mode="velocity_ff"
+)
 
 
 def preset(name: str, **changes) -> PlantParams:
@@ -389,12 +408,15 @@ class Plant:
             h[rows] = 0.0
 
     # ------------------------------------------------------------------ dynamics
-    def _structure(self, accel: np.ndarray, velocity: np.ndarray | None) -> np.ndarray:
+    def _structure(
+        self, accel: np.ndarray, velocity: np.ndarray | None, reinit: bool | np.ndarray
+    ) -> np.ndarray:
         P, dt, hz = self.params, self.dt_s, self._horiz
         vel_mode = np.zeros_like(self.p, dtype=bool) if velocity is None else np.isfinite(velocity)
         v_sp = np.zeros_like(self.p) if velocity is None else np.where(vel_mode, velocity, 0.0)
         if P.structure == "reference":
-            switched = vel_mode != self._vel_mode
+            re = np.broadcast_to(np.asarray(reinit, dtype=bool).reshape(-1, 1), self.p.shape)
+            switched = (vel_mode != self._vel_mode) & re
             if switched.any():
                 # a new guided sub-mode: reference at the measured state, integrator keeps the
                 # output so the airframe's acceleration does not jump
@@ -402,7 +424,7 @@ class Plant:
                 self.p_r[switched] = self.p[switched]
                 self.v_r[switched] = self.v[switched]
                 self.a_r[switched] = 0.0
-            self._vel_mode = vel_mode
+            self._vel_mode = np.where(re, vel_mode, self._vel_mode)
             self.p_r += self.v_r * dt + 0.5 * self.a_r * dt * dt
             self.v_r += self.a_r * dt
             target = np.where(
@@ -433,7 +455,12 @@ class Plant:
             u[:, :hz] *= s[:, None]
         return u
 
-    def step(self, accel: np.ndarray, velocity: np.ndarray | None = None) -> None:
+    def step(
+        self,
+        accel: np.ndarray,
+        velocity: np.ndarray | None = None,
+        reinit: bool | np.ndarray = True,
+    ) -> None:
         """Advance every vehicle by ``dt_s`` with the setpoint held over the step.
 
         Parameters
@@ -442,19 +469,29 @@ class Plant:
             given) [m/s^2].
         velocity : ndarray (nv, n_axes), optional: velocity setpoint [m/s]; NaN entries (or
             None) = acceleration-only on that vehicle/axis.
+        reinit : with "reference", a change between acceleration and velocity setpoints starts a
+            new guided sub-mode (reference re-initialised). False = the stack's own fallback
+            within the same sub-mode (ArduCopter's GUID_TIMEOUT brake: velocity zero, no reinit).
+            A bool or one bool per vehicle, shape (nv,).
         """
         accel = np.asarray(accel, dtype=float).reshape(self.nv, self.n_axes)
         if self.params.is_ideal and velocity is None:
             u = accel  # the ideal plant: no structure at all (bit-identical to the old sim)
         else:
-            u = self._structure(accel, velocity)
+            u = self._structure(accel, velocity, reinit)
         self.u = u
         n = self.n_axes
-        # gust first, as the previous sim did (it bypasses the lag)
-        if self.params.wind_gust_m_s2 > 0:
+        # gust first, as the previous sim did (it bypasses the lag); quadratic drag likewise
+        if self.params.wind_gust_m_s2 > 0 or self.params.drag_quad_per_m > 0:
             dt = self.dt_s
-            self.v = self.v + self.wind * dt
-            self.p = self.p + 0.5 * self.wind * dt**2
+            w = self.wind
+            if self.params.drag_quad_per_m > 0:
+                hz = self._horiz
+                w = w.copy()
+                speed = np.linalg.norm(self.v[:, :hz], axis=1, keepdims=True)
+                w[:, :hz] -= self.params.drag_quad_per_m * speed * self.v[:, :hz]
+            self.v = self.v + w * dt
+            self.p = self.p + 0.5 * w * dt**2
         x = np.hstack([self.p, self.v, self.a]) if self._lagged else np.hstack([self.p, self.v])
         if self._m == 0 and self._f == 0.0:
             x = x @ self._A.T + u @ self._B.T

@@ -171,6 +171,7 @@ def run_team(
         p0, v0 = initial_states[:, :n].copy(), initial_states[:, n : 2 * n].copy()
     truth = Plant(pp, p0, v0, ts / substeps, seed=s.sim.seed if seed is None else seed)
     x = truth.state()
+    v_believed = x[:, n:].copy()  # each companion's measured velocity (velocity_ff setpoints)
     down = np.array([v.position_m[2] for v in s.vehicles])  # planar: altitude held
 
     schemes = [VehicleScheme(s, k, design=design) for k in range(nv)]
@@ -250,6 +251,7 @@ def run_team(
                     )
                 )
             meas = np.concatenate(truth.measure(rng, i))
+            v_believed[i] = meas[n:]
             res = schemes[i].step(t, meas, peers)
             step_results.append(res)
 
@@ -277,7 +279,10 @@ def run_team(
         truth.update_wind(rng, ts)
         u_apply = np.clip(u_arr[step], -a_lim, a_lim)
         for sub in range(substeps):
-            truth.step(u_apply)
+            if pp.setpoint_mode == "velocity_ff":  # one setpoint per sub-step along the plan
+                truth.step(u_apply, v_believed + u_apply * (sub * truth.dt_s))
+            else:
+                truth.step(u_apply)
             idx = step * substeps + sub + 1
             fine_t[idx] = t + (sub + 1) * truth.dt_s
             for k in range(nv):

@@ -94,22 +94,24 @@ def test_reference_structure_holds_speed_at_zero_acceleration_and_brakes_on_velo
     v_after = plant.v[0, 0]
     assert 3.4 < v_after < 4.0  # jerk ramp and dead time cost a little of the ideal 4 m/s
     hold = _fly(plant, np.zeros((1, 2)), None, 6.0)
-    assert np.all(np.abs(hold[-300:] - hold[-1]) < 0.02)  # afx = 0: the speed is kept
-    assert hold[-1] > v_after
-    brake = _fly(plant, np.zeros((1, 2)), np.zeros((1, 2)), 6.0)
-    assert abs(brake[-1]) < 0.02
+    # afx = 0: the speed is kept (the real STOP_afx0 drifted 4.12 -> 4.02 m/s over 8 s)
+    # (after the jerk ramp's 0.2 m/s, as measured 4.0 -> 4.5 s)
+    settled = hold[100:]
+    assert np.ptp(settled) < 0.1 and settled.min() > v_after
+    brake = _fly(plant, np.zeros((1, 2)), np.zeros((1, 2)), 8.0)
+    assert abs(brake[-1]) < 0.05  # a small overshoot decays (real STOP_vel0: -0.15 m/s)
     decel = -np.diff(brake) / plant.dt_s
     assert decel.max() < p.accel_limit_m_s2
     assert np.all(np.abs(brake[-100:]) < 0.1)  # stopped (timing: tests/test_stack_fidelity.py)
 
 
 def test_direct_velocity_loop_holds_speed_against_drag():
-    p = preset("px4-sih-velff")
+    p = PlantParams(drag_per_s=1.0, kv_vel_per_s=2.0, ki_vel_per_s2=1.0, delay_s=0.1)
     plant = Plant(p, np.zeros((1, 2)), np.zeros((1, 2)), 0.01)
     v = _fly(plant, np.zeros((1, 2)), np.array([[2.0, 0.0]]), 20.0)
-    assert v[-1] == pytest.approx(2.0, abs=0.05)  # the I term wins against drag
+    assert v[-1] == pytest.approx(2.0, abs=0.01)  # the I term wins against drag
     acc = _fly(plant, np.array([[0.61, 0.0]]), None, 20.0)  # acceleration only: drag wins
-    assert acc[-1] < 0.61 / p.drag_per_s + 0.01
+    assert acc[-1] == pytest.approx(0.61 / p.drag_per_s, abs=0.01)
 
 
 def test_noise_is_seeded_and_within_its_stated_bound():
@@ -184,3 +186,35 @@ def test_every_preset_has_the_four_stacks():
     assert {"ideal", "arducopter-4.5", "px4-sih-accel", "px4-sih-velff"} <= set(PRESETS)
     assert PRESETS["ideal"].is_ideal
     assert not any(PRESETS[k].is_ideal for k in PRESETS if k != "ideal")
+
+
+def test_quadratic_drag_gives_the_tanh_velocity_of_a_constant_push():
+    dt, a, c = 0.001, 1.0, 0.57
+    plant = Plant(PlantParams(drag_quad_per_m=c), np.zeros((1, 2)), np.zeros((1, 2)), dt)
+    vt = math.sqrt(a / c)
+    for step in range(1, 4001):
+        plant.step(np.array([[a, 0.0]]))
+        if step % 500 == 0:
+            t = step * dt
+            assert plant.v[0, 0] == pytest.approx(vt * math.tanh(a * t / vt), abs=2e-3)
+
+
+def test_setpoint_mode_is_validated_and_velff_is_the_same_airframe():
+    with pytest.raises(ValueError, match="setpoint_mode"):
+        PlantParams(setpoint_mode="position")
+    a, b = PRESETS["px4-sih-accel"], PRESETS["px4-sih-velff"]
+    assert b.setpoint_mode == "velocity_ff" and a.setpoint_mode == "accel"
+    assert a.with_(preset=b.preset, setpoint_mode=b.setpoint_mode) == b
+
+
+def test_a_guided_timeout_brakes_within_the_same_sub_mode():
+    # velocity zero without re-initialisation keeps the reference (a smooth brake from the
+    # reference's speed); a new velocity sub-mode restarts it at the measured state
+    p = preset("arducopter-4.5")
+    a = Plant(p, np.zeros((2, 2)), np.zeros((2, 2)), 0.01)
+    for _ in range(300):
+        a.step(np.array([[1.0, 0.0], [1.0, 0.0]]))
+    assert np.array_equal(a.v_r[0], a.v_r[1])
+    a.step(np.zeros((2, 2)), np.zeros((2, 2)), reinit=np.array([False, True]))
+    assert a.v_r[0, 0] > a.v_r[1, 0] + 1e-3 or not np.allclose(a.integ[0], a.integ[1])
+    assert np.allclose(a.v_r[1], a.v[1] + a.a_r[1] * 0.01, atol=0.05)

@@ -115,3 +115,48 @@ def test_delay_shifts_the_response_by_whole_steps():
         late.step()
         hist.append((ref.v[0, 0], late.v[0, 0]))
     np.testing.assert_allclose([h[1] for h in hist[8:]], [h[0] for h in hist[:-8]], atol=1e-12)
+
+
+def test_ideal_plant_preset_is_the_exact_double_integrator():
+    from companion.model import double_integrator
+    from companion.plant import PRESETS
+
+    dt = 0.01
+    fleet = _airborne_fleet(dt_s=dt, plant=PRESETS["ideal"])
+    rng = np.random.default_rng(8)
+    m = double_integrator(dt, 3)
+    x = np.concatenate([fleet.p[0], fleet.v[0]])
+    for u in rng.uniform(-2, 2, size=(10, 3)):
+        fleet.set_target(0, acc=u)
+        for _ in range(20):
+            fleet.step()
+            x = m.A @ x + m.B @ u
+    np.testing.assert_allclose(np.concatenate([fleet.p[0], fleet.v[0]]), x, atol=1e-9)
+
+
+def test_default_physics_is_the_flavours_identified_stack_and_ideal_one_flag_away():
+    from companion.config import DEFAULT_CONFIG, load_scenario
+    from companion.plant import PRESETS
+    from sitl.world import physics_for
+
+    s = load_scenario(DEFAULT_CONFIG)
+    assert physics_for(s, "ardupilot").plant == PRESETS["arducopter-4.5"]
+    assert physics_for(s, "px4").plant == PRESETS["px4-sih-accel"]
+    assert physics_for(s, "px4", plant="ideal").plant.is_ideal
+    legacy = physics_for(s, "px4", tau_s=0.2)
+    assert legacy.plant is None and legacy.plant_params().tau_s == 0.2
+
+
+def test_px4_altitude_hold_settles_off_target_within_its_bound():
+    from companion.plant import PRESETS
+
+    p = PRESETS["px4-sih-accel"]
+    fleet = _airborne_fleet(n=8, dt_s=0.01, plant=p, seed=4)
+    for i in range(8):
+        fleet.hold_position(i, np.array([0.0, 0.0, -10.0]))
+    for _ in range(3000):
+        fleet.step()
+    err = np.abs(fleet.p[:, 2] + 10.0)
+    lo, hi = p.alt_hold_error_m
+    assert np.all((err > lo - 0.02) & (err < hi + 0.02))
+    np.testing.assert_allclose(fleet.p[:, 2], -10.0 + fleet.plant.alt_bias_m, atol=0.02)
