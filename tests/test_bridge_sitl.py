@@ -28,7 +28,9 @@ def flown(request):
 
     flavour = request.param
     scenario = load_scenario(DEFAULT_CONFIG)
-    world = World(scenario, flavour, base_port=free_udp_port(), n_vehicles=1)
+    # the legacy lag plant: these checks are about the bridge, not the stacks' altitude hold
+    # error that the emulator's default (identified) plants have
+    world = World(scenario, flavour, base_port=free_udp_port(), n_vehicles=1, tau_s=0.1)
     ep = world.endpoints[0]
     link = open_connection(ep.pymavlink_url, source_system=ep.sysid)
     stop = threading.Event()

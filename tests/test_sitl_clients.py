@@ -111,7 +111,10 @@ class Monitor(threading.Thread):
 
 def test_mavsdk_flies_px4_flavour_offboard_acceleration_and_matches_the_lagged_model(tmp_path):
     base = free_port_range(1)
-    emu = Emulator("--flavour", "px4", "--vehicles", "1", "--base-port", str(base))
+    # the legacy lag plant, which the physics check below models
+    emu = Emulator(
+        "--flavour", "px4", "--vehicles", "1", "--base-port", str(base), "--tau", str(DEFAULT_TAU_S)
+    )
     mon = None
     try:
         port, local = emu.endpoints[1]
