@@ -155,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     for case in arducopter_cases(args.data) + [px4_case(args.data)]:
         v = fly_case(case, args.plant)
         r = rms_h(v, case)
+        rn, re_ = np.sqrt(np.mean((v[:, :2] - case.v[:, :2]) ** 2, axis=0))
         rows.append((case.stack, case.name, r))
-        print(f"{case.stack:10s} {case.name:13s} RMS {r:.4f} m/s", flush=True)
+        print(
+            f"{case.stack:10s} {case.name:13s} RMS {r:.4f} m/s (north {rn:.4f}, east {re_:.4f})",
+            flush=True,
+        )
     worst = max(r for s, _, r in rows if s == "arducopter")
     print(f"arducopter worst RMS {worst:.4f} m/s", file=sys.stderr)
     return 0 if math.isfinite(worst) else 1
