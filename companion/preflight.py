@@ -11,9 +11,31 @@ Vehicles closer than the collision distance are refused when the config is loade
 (companion/config.py). Starts inside each other's protection zones are allowed: the scheme
 handles them with emergency stops (Section V, Fig. 2b) and the tests fly such starts.
 Pure: scenario and design in, an exception or nothing out.
+
+Those checks are made on the *configured* starts. A real vehicle starts where it stands, so
+:func:`start_position_report` compares an autopilot's measured team-frame position with its
+configured start (``formation companion --check`` and ``formation launch --fleet``):
+
+* horizontal distance from the start at most :func:`start_limits` ``max_offset_m`` = min(hw,
+  (s_min - d_c) / 2), hw the protection-zone half-width, s_min the closest pair of configured
+  starts, d_c the collision distance. The run-up from where a vehicle stands to its start is
+  flown without collision avoidance (the scheme only starts at t0): two vehicles each off by
+  less than (s_min - d_c) / 2 towards each other stay more than d_c apart where they take off
+  and on their run-up (both run up at the same rate, so their relative position stays within
+  2 x offset of the configured one). hw is the scale at which the scheme tolerates a vehicle
+  not being where it is planned (an emergency stop stays inside its zone); farther than that,
+  the configured start geometry that the checks above passed says nothing about this start.
+* on the ground (disarmed), team-frame altitude within ``max_ground_alt_error_m`` = min(5 m,
+  half the flight height) of 0: the team origin is on the ground of the field, so a vehicle on
+  the ground reads about 0 there, give or take its GNSS/baro origin error (a few metres). The
+  companion takes off to the config's altitude in the team frame: an error of half the flight
+  height would halve the real height above ground (or put it underground).
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,8 +43,13 @@ from companion.config import Scenario
 from companion.sets import SetsDesign
 
 __all__ = [
+    "GNSS_ALT_TOLERANCE_M",
+    "StartLimits",
+    "StartReport",
     "UnsafeScenarioError",
     "preflight",
+    "start_limits",
+    "start_position_report",
     "start_separation_violations",
     "slot_separation_violations",
 ]
@@ -95,3 +122,123 @@ def preflight(scenario: Scenario, design: SetsDesign) -> None:
         )
     if problems:
         raise UnsafeScenarioError(f"{s.source}: cannot start safely: " + "; ".join(problems))
+
+
+# ---------------------------------------------------------------------------------------------
+# measured start positions (module doc)
+# ---------------------------------------------------------------------------------------------
+GNSS_ALT_TOLERANCE_M = 5.0  # GNSS vertical origin error of a converged receiver, a few metres
+
+
+@dataclass(frozen=True)
+class StartLimits:
+    """How far a measured start may be from the configured one (module doc)."""
+
+    max_offset_m: float  # horizontal distance from the configured start [m]
+    offset_why: str  # which bound set it, in words
+    max_ground_alt_error_m: float  # |team-frame altitude| of a vehicle on the ground [m]
+    alt_why: str
+
+
+@dataclass(frozen=True)
+class StartReport:
+    """Result of :func:`start_position_report`: ``lines`` in ``--check``'s format."""
+
+    ok: bool
+    lines: tuple[str, ...]
+    offset_m: float  # horizontal distance from the configured start [m]
+    limits: StartLimits
+
+
+def start_limits(
+    scenario: Scenario, design: SetsDesign, vehicle_id: int, max_offset_m: float | None = None
+) -> StartLimits:
+    """The limits for vehicle ``vehicle_id``; ``max_offset_m`` may only tighten the offset."""
+    hw = float(design.zone.half_width_m)
+    dc = scenario.protection.collision_distance_m
+    p = np.array([v.position_m[:2] for v in scenario.vehicles])
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    s_min = float(np.min(d))
+    pair = 0.5 * (s_min - dc) if math.isfinite(s_min) else math.inf
+    if pair < hw:
+        off, why = (
+            pair,
+            (
+                f"half of the closest start spacing {s_min:.2f} m minus the collision distance "
+                f"{dc:.2f} m"
+            ),
+        )
+    else:
+        off, why = hw, "the protection-zone half-width"
+    if max_offset_m is not None and max_offset_m < off:
+        off, why = float(max_offset_m), "the fleet file's preflight.max_start_offset_m"
+    v = next(v for v in scenario.vehicles if v.id == vehicle_id)
+    height = -float(v.position_m[2])
+    if height > 0 and 0.5 * height < GNSS_ALT_TOLERANCE_M:
+        alt, alt_why = 0.5 * height, f"half the flight height {height:.2f} m"
+    else:
+        alt, alt_why = GNSS_ALT_TOLERANCE_M, "the GNSS/baro origin tolerance"
+    return StartLimits(off, why, alt, alt_why)
+
+
+def start_position_report(
+    scenario: Scenario,
+    design: SetsDesign,
+    vehicle_id: int,
+    pos_ned_m: np.ndarray,
+    *,
+    on_ground: bool,
+    max_offset_m: float | None = None,
+) -> StartReport:
+    """Compare vehicle ``vehicle_id``'s measured team-frame position ``pos_ned_m`` (3,) [m]
+    with its configured start (module doc). The altitude is checked only ``on_ground``."""
+    lim = start_limits(scenario, design, vehicle_id, max_offset_m)
+    v = next(v for v in scenario.vehicles if v.id == vehicle_id)
+    pos = np.asarray(pos_ned_m, dtype=float).reshape(3)
+    if not np.all(np.isfinite(pos)):
+        bad = f"FAIL vehicle {vehicle_id}: team-frame position {pos.tolist()} is not finite"
+        return StartReport(False, (bad,), math.nan, lim)
+    start = np.asarray(v.position_m[:2], dtype=float)
+    off = float(np.linalg.norm(pos[:2] - start))
+    lines = []
+    ok = off <= lim.max_offset_m
+    where = (
+        f"at north {pos[0]:.2f} east {pos[1]:.2f} m, configured start north {start[0]:.2f} "
+        f"east {start[1]:.2f} m"
+    )
+    if ok:
+        lines.append(
+            f"ok   vehicle {vehicle_id} is {_dist(off)} from its configured start ({where}; "
+            f"limit {lim.max_offset_m:.2f} m)"
+        )
+    else:
+        lines.append(
+            f"FAIL vehicle {vehicle_id} is {_dist(off)} from its configured start ({where}), "
+            f"more than the limit {lim.max_offset_m:.2f} m ({lim.offset_why}): move it to its "
+            "start, or check the config's [team_frame] and the GNSS fix"
+        )
+    alt = -float(pos[2])
+    if on_ground:
+        good = abs(alt) <= lim.max_ground_alt_error_m
+        ok &= good
+        if good:
+            lines.append(
+                f"ok   vehicle {vehicle_id} on the ground at team-frame altitude {alt:.2f} m "
+                f"(limit +-{lim.max_ground_alt_error_m:.2f} m)"
+            )
+        else:
+            side = "underground" if alt < 0 else "above the team origin"
+            lines.append(
+                f"FAIL vehicle {vehicle_id} on the ground reads team-frame altitude {alt:.2f} m "
+                f"({abs(alt):.1f} m {side}), more than +-{lim.max_ground_alt_error_m:.2f} m "
+                f"({lim.alt_why}): the origin altitude is wrong (config [team_frame] alt_m vs "
+                "the autopilot's home/EKF origin altitude)"
+            )
+    else:
+        lines.append(f"info vehicle {vehicle_id} is armed: ground altitude not checked")
+    return StartReport(ok, tuple(lines), off, lim)
+
+
+def _dist(m: float) -> str:
+    return f"{m / 1000:.1f} km" if m >= 10_000 else f"{m:.2f} m"
