@@ -111,11 +111,22 @@ def main(argv: list[str] | None = None) -> int:
             link = open_connection(ap_url, source_system=args.vehicle)
             ap = make_adapter(args.flavour, link, team_origin_of(scenario), clock=clock.now)
             rep = check_autopilot(ap, clock, timeout_s=args.check_timeout)
-            for line in rep.lines:
+            lines, ok = list(rep.lines), rep.ok
+            if ok:  # the position is plausible for the config (companion/preflight.py)
+                from companion.preflight import start_position_report
+                from companion.sets import design_sets
+
+                pos = ap.state().pos_ned_m
+                design = design_sets(scenario)
+                st = start_position_report(
+                    scenario, design, args.vehicle, pos, on_ground=not ap.armed()
+                )
+                lines, ok = lines + list(st.lines), st.ok
+            for line in lines:
                 print(line)
-            print("check: OK" if rep.ok else "check: FAILED")
+            print("check: OK" if ok else "check: FAILED")
             link.close()
-            return ExitCode.OK if rep.ok else ExitCode.CHECK_FAILED
+            return ExitCode.OK if ok else ExitCode.CHECK_FAILED
         key = load_key(args.key) if args.key else None
         rt = open_runtime(
             scenario,
