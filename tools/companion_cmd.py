@@ -48,6 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--status", default=None, help="JSON status file")
     p.add_argument("--run-up", type=float, default=5.0, help="run-up before t0 [s]")
     p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
+    p.add_argument("--gcs", default=None, help="forward the autopilot stream to udpout:HOST:PORT")
     p.add_argument("--log-level", default="WARNING")
     return p
 
@@ -70,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         team_origin_of,
     )
     from mavlink_bridge.connection import ConnectionError_
+    from mavlink_bridge.forward import GcsUrlError, forward_link
     from mavlink_bridge.signing import SigningKeyError, load_key
 
     try:
@@ -145,7 +147,9 @@ def main(argv: list[str] | None = None) -> int:
             tlog_path=args.tlog or f"vehicle_{args.vehicle}.tlog",
             key=key,
         )
-    except (ConnectionError_, SigningKeyError, OSError) as e:
+        if args.gcs:  # live view: mavlink_bridge/forward.py (never blocks the loop)
+            forward_link(rt.ap_link, rt.tlog, args.gcs)
+    except (ConnectionError_, SigningKeyError, OSError, GcsUrlError) as e:
         print(f"formation companion: {e}", file=sys.stderr)
         return ExitCode.BAD_ARGS
     rt.install_signal_handlers()
