@@ -1,6 +1,8 @@
 """``formation launch`` library: SITL + radio hub + one companion process per vehicle.
 
-:func:`launch` starts the SITL world (``formation sitl``), the team-link radio
+:func:`launch` starts the SITL world (``formation sitl``; with ``fleet``, no emulator: the
+companions fly the fleet file's autopilots, after the pre-flight check of
+:mod:`tools.fleet_preflight` passed for every one of them), the team-link radio
 (:mod:`tools.radio`) and one ``formation companion`` per vehicle, all on 127.0.0.1, waits until
 every companion is ready (in OFFBOARD/GUIDED at its run-up hold point), writes the common start
 time t0 (``DIR/start.json``), waits for the flight, stops everything (no orphans: children die
@@ -13,6 +15,10 @@ the tlogs into a run directory (:func:`run_from_tlogs`, :func:`write_launch_dir`
                             from the tlogs: positions from the autopilots' LOCAL_POSITION_NED
                             converted to the team frame through their GPS_GLOBAL_ORIGIN
     DIR/scenario.toml, DIR/design.json, DIR/status_<id>.json, DIR/*.log
+    DIR/preflight.json      (``fleet`` only) what the pre-flight check found per vehicle
+
+With ``gcs`` every companion forwards its autopilot's stream to that ground-station address
+(mavlink_bridge/forward.py), so QGroundControl or MAVProxy there shows the whole team.
 """
 
 from __future__ import annotations
@@ -35,13 +41,25 @@ from companion.config import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
 
-__all__ = ["LaunchError", "LaunchResult", "launch", "run_from_tlogs", "write_launch_dir"]
+__all__ = [
+    "LaunchError",
+    "LaunchResult",
+    "PreflightRefused",
+    "launch",
+    "run_from_tlogs",
+    "write_launch_dir",
+]
 
 FINE_DT_S = 0.02  # separation check grid [s]
 
 
 class LaunchError(RuntimeError):
     """A launch that could not start or finish (the message names the vehicle)."""
+
+
+class PreflightRefused(LaunchError):
+    """The fleet's pre-flight check failed: nothing was armed (the message names the vehicles,
+    the distances and the limits)."""
 
 
 @dataclass
@@ -123,6 +141,9 @@ def launch(
     on_ready=None,
     tau_s: float | None = None,
     airborne: bool = False,
+    fleet=None,
+    gcs: str | None = None,
+    preflight_timeout_s: float = 60.0,
 ) -> LaunchResult:
     """Fly ``config`` with one OS process per companion; returns the summary.
 
@@ -153,21 +174,49 @@ def launch(
         Start the SITL vehicles in the air at their configured state (no arm/take-off).
     on_ready : callable(dict), optional
         Called once flying with ``{"procs": {id: Popen}, "t0_s", "clock_ref", ...}`` (tests).
+    fleet : path or tools.fleet.Fleet, optional
+        Fly these autopilots instead of starting the emulator (``flavour``, ``base_port``,
+        ``tau_s`` and ``airborne`` are then unused; ``speedup`` must be 1). Each is checked
+        first (:func:`tools.fleet_preflight.check_fleet`), and a failure refuses the launch.
+    gcs : str, optional
+        Ground-station URL (``udpout:127.0.0.1:14550``) every companion forwards to.
+    preflight_timeout_s : float
+        How long the pre-flight waits for a fleet's heartbeats and origins [s].
 
     Raises
     ------
     LaunchError
         A child failed to start, a companion did not become ready (named), or a run timed out.
+    PreflightRefused
+        The fleet's pre-flight check failed (before anything started or armed).
+    ConfigError
+        A bad scenario or fleet file.
+    ValueError
+        ``fleet`` with ``speedup`` != 1 or ``airborne``.
     """
     from tools.companion_cmd import AP_BASE, TEAM_BASE_PORT
 
     cfg = str(config)
     scenario = load_scenario(cfg)
+    fl = None
+    if fleet is not None:
+        from tools.fleet import Fleet, load_fleet
+
+        fl = fleet if isinstance(fleet, Fleet) else load_fleet(fleet, scenario)
+        if speedup != 1.0 or airborne:
+            raise ValueError(
+                "a fleet flies real autopilots in real time, from the ground: "
+                "speedup must be 1 and airborne off"
+            )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for f in out.glob("*.tlog"):
         f.unlink()
-    (out / "start.json").unlink(missing_ok=True)
+    for f in ("start.json", "preflight.json"):
+        (out / f).unlink(missing_ok=True)
+    checks = None
+    if fl is not None:
+        checks = _preflight(scenario, fl, out, preflight_timeout_s)
     duration = float(duration_s if duration_s is not None else scenario.sim.duration_s)
     base = AP_BASE[flavour][0] if base_port is None else int(base_port)
     stride = AP_BASE[flavour][1]
@@ -179,28 +228,8 @@ def launch(
     ref_mono, ref_utc = time.monotonic(), time.time()
     interrupted = False
     try:
-        sitl = _spawn(
-            [
-                py,
-                "-m",
-                "tools.cli",
-                "sitl",
-                cfg,
-                "--flavour",
-                flavour,
-                "--speedup",
-                str(speedup),
-                "--base-port",
-                str(base),
-                "--status",
-                str(out / "sitl_status.json"),
-                "--tau",
-                str(scenario.model.inner_loop_tau_s if tau_s is None else tau_s),
-            ]
-            + (["--airborne"] if airborne else []),
-            out / "sitl.log",
-        )
-        procs.append(sitl)
+        if fl is None:
+            procs.append(_spawn_sitl(cfg, scenario, out, flavour, speedup, base, tau_s, airborne))
         radio_cmd = [
             py,
             "-m",
@@ -222,9 +251,11 @@ def launch(
             radio_cmd += ["--control-port", str(control_port)]
         radio = _spawn(radio_cmd, out / "radio.log")
         procs.append(radio)
-        _wait_line(sitl, out / "sitl.log", "sitl: ready", 30.0, "the SITL")
+        if fl is None:
+            _wait_line(procs[0], out / "sitl.log", "sitl: ready", 30.0, "the SITL")
         _wait_line(radio, out / "radio.log", "radio: ready", 10.0, "the radio hub")
         for k, vid in enumerate(ids):
+            fv = fl.vehicle(vid) if fl is not None else None
             cmd = [
                 py,
                 "-m",
@@ -234,9 +265,9 @@ def launch(
                 "--vehicle",
                 str(vid),
                 "--flavour",
-                flavour,
+                fv.flavour if fv else flavour,
                 "--autopilot",
-                f"udpin:127.0.0.1:{base + stride * k}",
+                fv.url if fv else f"udpin:127.0.0.1:{base + stride * k}",
                 "--peers",
                 f"udpout:127.0.0.1:{tport + k}",
                 "--speedup",
@@ -260,6 +291,8 @@ def launch(
             ]
             if key_file:
                 cmd += ["--key", str(key_file)]
+            if gcs:
+                cmd += ["--gcs", gcs]
             cmd += (extra_companion_args or {}).get(vid, [])
             (out / f"status_{vid}.json").unlink(missing_ok=True)
             comps[vid] = _spawn(cmd, out / f"companion_{vid}.log")
@@ -323,24 +356,93 @@ def launch(
     start = _read_json(out / "start.json")
     if start is None:
         raise LaunchError("interrupted before the start" if interrupted else "no start time")
-    run = run_from_tlogs(scenario, out, float(start["t0_s"]))
+    sysids = {v.id: v.sysid for v in fl.vehicles} if fl is not None else None
+    run = run_from_tlogs(scenario, out, float(start["t0_s"]), sysids=sysids)
     summary = write_launch_dir(
         run,
         out,
         statuses=statuses,
         codes=codes,
         speedup=speedup,
-        flavour=flavour,
+        flavour=flavour if fl is None else _fleet_flavour(fl),
         interrupted=interrupted,
+        fleet=_fleet_summary(fl, checks) if fl is not None else None,
+        gcs=gcs,
     )
     return LaunchResult(out, summary, codes, statuses)
+
+
+def _spawn_sitl(cfg, scenario, out, flavour, speedup, base, tau_s, airborne) -> subprocess.Popen:
+    cmd = [
+        sys.executable,
+        "-m",
+        "tools.cli",
+        "sitl",
+        cfg,
+        "--flavour",
+        flavour,
+        "--speedup",
+        str(speedup),
+        "--base-port",
+        str(base),
+        "--status",
+        str(out / "sitl_status.json"),
+        "--tau",
+        str(scenario.model.inner_loop_tau_s if tau_s is None else tau_s),
+    ]
+    return _spawn(cmd + (["--airborne"] if airborne else []), out / "sitl.log")
+
+
+def _preflight(scenario: Scenario, fleet, out: Path, timeout_s: float) -> dict:
+    """Check every autopilot of ``fleet`` (tools/fleet_preflight.py), write preflight.json and
+    raise :class:`PreflightRefused` naming every failure."""
+    from companion.sets import design_sets
+    from tools.fleet_preflight import check_fleet
+
+    log.info("pre-flight: checking %d autopilots of %s", len(fleet.vehicles), fleet.source)
+    checks = check_fleet(scenario, fleet, design_sets(scenario), timeout_s=timeout_s)
+    (out / "preflight.json").write_text(
+        json.dumps({str(k): c.as_dict() for k, c in checks.items()}, indent=1)
+    )
+    for c in checks.values():
+        for line in c.lines:
+            log.info("pre-flight: %s", line)
+    bad = [f for c in checks.values() if not c.ok for f in c.failures or [f"vehicle {c.vehicle}"]]
+    if bad:
+        raise PreflightRefused("pre-flight refused the launch (nothing armed): " + "; ".join(bad))
+    return checks
+
+
+def _fleet_flavour(fleet) -> str:
+    fl = fleet.flavours
+    return fl.pop() if len(fl) == 1 else "mixed"
+
+
+def _fleet_summary(fleet, checks: dict | None) -> dict:
+    return {
+        "source": fleet.source,
+        "name": fleet.name,
+        "vehicles": {
+            str(v.id): {
+                "url": v.url,
+                "flavour": v.flavour,
+                "sysid": v.sysid,
+                "start_offset_m": getattr((checks or {}).get(v.id), "offset_m", None),
+                "start_offset_limit_m": getattr((checks or {}).get(v.id), "limit_m", None),
+            }
+            for v in fleet.vehicles
+        },
+    }
 
 
 # ---------------------------------------------------------------------------------------------
 # tlogs -> run
 # ---------------------------------------------------------------------------------------------
-def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
+def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int, sysid: int | None = None) -> dict:
     """Autopilot positions (team frame) and step records of one companion tlog.
+
+    ``sysid`` is the autopilot's MAVLink system id (default ``vid``: the fleet file may say
+    otherwise); the step records are the companion's own (sysid ``vid``).
 
     Returns a dict with ``lpn_t`` (M,) sample times [team s], ``lpn_pos`` (M, 3) and ``lpn_vel``
     (M, 3) team-frame, and ``steps``: list of :class:`companion.runtime.StepRecord`.
@@ -356,6 +458,7 @@ def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
 
     team = team_origin_of(scenario)
     n = scenario.model.dimensions
+    ap_sysid = vid if sysid is None else sysid
     offset = None
     t, boot, pos, vel, steps = [], [], [], [], []
     types = ["LOCAL_POSITION_NED", "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "DEBUG_FLOAT_ARRAY"]
@@ -368,7 +471,7 @@ def read_vehicle_tlog(path: Path, scenario: Scenario, vid: int) -> dict:
             if name.rstrip("\x00") == STEP_NAME.decode() and m.get_srcSystem() == vid:
                 steps.append(decode_step_record(m, n))
             continue
-        if m.get_srcSystem() != vid or m.get_srcComponent() != 1:
+        if m.get_srcSystem() != ap_sysid or m.get_srcComponent() != 1:
             continue
         if typ == "GPS_GLOBAL_ORIGIN":
             offset = team.offset_of(
@@ -422,8 +525,11 @@ def _interp(t_q: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(t_q, t, y[:, j]) for j in range(y.shape[1])], axis=1)
 
 
-def run_from_tlogs(scenario: Scenario, out: Path, t0_s: float):
-    """A :class:`companion.team.TeamRun` rebuilt from ``out/vehicle_<id>.tlog``.
+def run_from_tlogs(
+    scenario: Scenario, out: Path, t0_s: float, sysids: dict[int, int] | None = None
+):
+    """A :class:`companion.team.TeamRun` rebuilt from ``out/vehicle_<id>.tlog``; ``sysids``
+    maps vehicle id -> autopilot sysid where they differ (a fleet file's ``sysid``).
 
     Step k of every vehicle is at scheme time k Ts (team time t0 + k Ts). Positions and
     velocities at the steps and on the ``FINE_DT_S`` separation grid are interpolated from the
@@ -437,7 +543,10 @@ def run_from_tlogs(scenario: Scenario, out: Path, t0_s: float):
     n = scenario.model.dimensions
     ts = scenario.model.period_s
     ids = [v.id for v in scenario.vehicles]
-    data = {vid: read_vehicle_tlog(out / f"vehicle_{vid}.tlog", scenario, vid) for vid in ids}
+    data = {
+        vid: read_vehicle_tlog(out / f"vehicle_{vid}.tlog", scenario, vid, (sysids or {}).get(vid))
+        for vid in ids
+    }
     T = max((max((s.k for s in d["steps"]), default=-1) + 1 for d in data.values()), default=0)
     nv = len(ids)
     t_s = np.arange(T) * ts
@@ -498,6 +607,8 @@ def write_launch_dir(
     speedup: float = 1.0,
     flavour: str = "px4",
     interrupted: bool = False,
+    fleet: dict | None = None,
+    gcs: str | None = None,
 ) -> dict:
     """summary.json (sim's keys + a ``launch`` section), vehicle_<id>.csv, scenario.toml,
     design.json. Returns the summary."""
@@ -519,6 +630,8 @@ def write_launch_dir(
         "missed_steps": sum(row.count("missed") for row in run.reason),
         "late_ms_p99_max": max(late) if late else None,
         "companions": {str(k): v for k, v in (statuses or {}).items()},
+        "fleet": fleet,
+        "gcs": gcs,
     }
     write_run(run, summary, out)
     return summary

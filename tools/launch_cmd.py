@@ -1,10 +1,15 @@
-"""``formation launch [CONFIG] --out DIR [--speedup X] [--duration S] [--flavour px4|ardupilot]``.
+"""``formation launch [CONFIG] --out DIR [--speedup X] [--duration S] [--flavour px4|ardupilot]
+[--fleet FILE] [--gcs udpout:HOST:PORT]``.
 
 Starts the SITL world, a team-link radio hub and one companion process per vehicle on
 127.0.0.1, flies the scenario, stops everything on completion or Ctrl-C, and writes the run
 directory (per-vehicle tlogs, vehicle_<id>.csv, summary.json with the keys of ``formation sim``,
-scenario.toml, design.json) that ``formation report DIR`` reads. Exit status: 0 clean, 3 a
-collision, 1 a launch failure (the message names the vehicle), 2 bad arguments, 130 Ctrl-C.
+scenario.toml, design.json) that ``formation report DIR`` reads. With ``--fleet FILE`` (a fleet
+TOML, configs/fleets/) no emulator is started: the companions fly those autopilots (PX4 or
+ArduPilot SITL, or hardware) after a pre-flight check of each (docs/DEPLOYMENT.md). With
+``--gcs`` every companion forwards its autopilot's stream to that ground-station port (live
+view in QGroundControl or MAVProxy). Exit status: 0 clean, 3 a collision, 1 a launch failure
+or a pre-flight refusal (the message names the vehicle), 2 bad arguments, 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/launch")
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--duration", type=float, default=None, help="scheme seconds to fly")
-    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default=None, help="emulator's")
     p.add_argument("--base-port", type=int, default=None)
     p.add_argument("--team-port", type=int, default=None)
     p.add_argument("--radio-loss", type=float, default=0.0)
@@ -33,11 +38,37 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
     p.add_argument("--ready-timeout", type=float, default=90.0)
     p.add_argument("--airborne", action="store_true", help="SITL vehicles start in the air")
+    p.add_argument("--fleet", default=None, help="fleet TOML: fly these autopilots, no emulator")
+    p.add_argument("--gcs", default=None, help="forward every autopilot to udpout:HOST:PORT")
+    p.add_argument("--preflight-timeout", type=float, default=60.0, help="--fleet check wait [s]")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s launch %(message)s")
     if not (a.speedup > 0 and math.isfinite(a.speedup)):
         print("formation launch: --speedup must be a finite number > 0", file=sys.stderr)
         return 2
+    if a.fleet is not None:
+        emulator_only = {
+            "--speedup": a.speedup != 1.0,
+            "--flavour": a.flavour is not None,
+            "--base-port": a.base_port is not None,
+            "--airborne": a.airborne,
+        }
+        bad = [k for k, given in emulator_only.items() if given]
+        if bad:
+            print(
+                f"formation launch: {', '.join(bad)} set the emulator, which --fleet does not "
+                "start (the fleet file gives each vehicle's flavour; real stacks run at 1x)",
+                file=sys.stderr,
+            )
+            return 2
+    if a.gcs is not None:
+        from mavlink_bridge.forward import GcsUrlError, parse_gcs_url
+
+        try:
+            parse_gcs_url(a.gcs)
+        except GcsUrlError as e:
+            print(f"formation launch: --gcs: {e}", file=sys.stderr)
+            return 2
     from tools.launch import LaunchError, launch
     from tools.sim_cmd import EXIT_COLLISION, print_summary
 
@@ -47,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             a.out,
             speedup=a.speedup,
             duration_s=a.duration,
-            flavour=a.flavour,
+            flavour=a.flavour or "px4",
             base_port=a.base_port,
             team_port=a.team_port,
             radio_loss=a.radio_loss,
@@ -56,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
             setpoint_mode=a.setpoint,
             ready_timeout_s=a.ready_timeout,
             airborne=a.airborne,
+            fleet=a.fleet,
+            gcs=a.gcs,
+            preflight_timeout_s=a.preflight_timeout,
         )
     except ConfigError as e:
         print(f"formation launch: {e}", file=sys.stderr)
