@@ -141,3 +141,31 @@ def test_gcs_sees_every_vehicle_at_the_run_dirs_positions(fleet_run):
         assert len(errs) > 50, vid
         # 1e-7 deg and the 0.2 s step interpolation at 0.9 m/s: centimetres
         assert np.max(errs) < 0.15, (vid, np.max(errs))
+
+
+@pytest.mark.slow
+def test_fleet_launch_over_tcp_to_ardupilot_style_autopilots(tmp_path):
+    """ArduPilot SITL's convention (TCP 5760+10i, the autopilot a TCP server): the pre-flight
+    connects and closes, then each companion connects again."""
+    from tools.launch import launch
+
+    base = free_port_range(3, stride=10)
+    emu = start_emulator(
+        THREE, tmp_path / "emu.log", "--flavour", "ardupilot", "--link", "tcp",
+        "--base-port", str(base),
+    )  # fmt: skip
+    fleet = fleet_file(
+        tmp_path / "ap.toml", [f"tcp:127.0.0.1:{base + 10 * i}" for i in range(3)], "ardupilot"
+    )
+    try:
+        res = launch(
+            THREE, tmp_path / "run", duration_s=6.0, team_port=free_port_range(3), fleet=fleet,
+            ready_timeout_s=120.0,
+        )  # fmt: skip
+    finally:
+        stop(emu)
+    assert res.exit_codes == {1: 0, 2: 0, 3: 0}
+    assert res.summary["collisions"] == 0 and res.summary["steps"] == 30
+    assert res.summary["launch"]["flavour"] == "ardupilot"
+    for vid in (1, 2, 3):
+        assert len((res.out / f"vehicle_{vid}.csv").read_text().splitlines()) == 31
