@@ -3,10 +3,13 @@ fleet files pointing at it."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 THREE = REPO / "configs" / "launch_three.toml"
@@ -54,3 +57,36 @@ def shifted_config(path: Path, *, replace: dict[str, str]) -> Path:
         text = text.replace(old, new)
     path.write_text(text)
     return path
+
+
+def gcs_position_errors(out: Path, vid: int, gpi: list) -> tuple[np.ndarray, int]:
+    """Horizontal distances [m] between the GLOBAL_POSITION_INT messages a ground station got
+    (any sysid; those of ``vid`` are used) and the run directory's ``vehicle_<vid>.csv`` at the
+    same instant, and how many such messages the companion's tlog recorded.
+
+    A message is dated by its ``time_boot_ms`` through the offset team time - boot time of the
+    same stream in the companion's tlog (its freshest read, as tools.launch.sample_times)."""
+    from companion.config import load_scenario
+    from companion.runtime import team_origin_of
+    from mavlink_bridge.tlog import read_tlog
+
+    team = team_origin_of(load_scenario(out / "scenario.toml"))
+    t0 = json.loads((out / "start.json").read_text())["t0_s"]
+    rec = [
+        r
+        for r in read_tlog(out / f"vehicle_{vid}.tlog", types=["GLOBAL_POSITION_INT"])
+        if r.msg.get_srcSystem() == vid
+    ]
+    off = min(r.timestamp_s - r.msg.time_boot_ms * 1e-3 for r in rec)
+    rows = np.loadtxt(out / f"vehicle_{vid}.csv", delimiter=",", skiprows=1, usecols=(0, 1, 2))
+    errs = []
+    for m in gpi:
+        if m.get_srcSystem() != vid:
+            continue
+        t = m.time_boot_ms * 1e-3 + off - t0
+        if not rows[0, 0] <= t <= rows[-1, 0]:
+            continue
+        p = team.to_ned(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
+        ref = [np.interp(t, rows[:, 0], rows[:, j]) for j in (1, 2)]
+        errs.append(float(np.hypot(p[0] - ref[0], p[1] - ref[1])))
+    return np.array(errs), len(rec)

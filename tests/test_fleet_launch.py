@@ -13,12 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from companion.config import load_scenario
-from companion.runtime import team_origin_of
 from mavlink_bridge.connection import open_connection
 from mavlink_bridge.testing import free_port_range, free_udp_port
-from mavlink_bridge.tlog import read_tlog
-from tests.fleet_helpers import THREE, fleet_file, start_emulator, stop
+from tests.fleet_helpers import THREE, fleet_file, gcs_position_errors, start_emulator, stop
 
 pytestmark = pytest.mark.sitl
 
@@ -99,45 +96,18 @@ def test_fleet_launch_flies_the_given_autopilots_to_formation_and_writes_the_run
     assert all(v["p"][0] > 10.0 for v in emu["vehicles"]), emu["vehicles"]
 
 
-def _boot_to_team(tlog, sysid: int) -> float:
-    """Team time - time_boot_ms of the autopilot's samples as the companion read them (the
-    freshest read is the constant offset, as tools.launch.sample_times takes it)."""
-    d = [
-        r.timestamp_s - r.msg.time_boot_ms * 1e-3
-        for r in read_tlog(tlog, types=["GLOBAL_POSITION_INT"])
-        if r.msg.get_srcSystem() == sysid
-    ]
-    return float(np.min(d))
-
-
 def test_gcs_sees_every_vehicle_at_the_run_dirs_positions(fleet_run):
     res, msgs, _ = fleet_run
     out = res.out
-    scenario = load_scenario(THREE)
-    team = team_origin_of(scenario)
-    t0 = json.loads((out / "start.json").read_text())["t0_s"]
     hb = {(m.get_srcSystem(), m.get_srcComponent()) for _, m in msgs if m.get_type() == "HEARTBEAT"}
     assert {(1, 1), (2, 1), (3, 1)} <= hb
     assert not any(m.get_srcComponent() == 191 for _, m in msgs)  # only the autopilots' streams
     for vid in (1, 2, 3):
         gpi = [m for _, m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
         gpi = [m for m in gpi if m.get_srcSystem() == vid]
-        rec = [
-            r for r in read_tlog(out / f"vehicle_{vid}.tlog", types=["GLOBAL_POSITION_INT"])
-            if r.msg.get_srcSystem() == vid
-        ]  # fmt: skip
+        errs, n_recorded = gcs_position_errors(out, vid, gpi)
         # everything the companion read reached the ground station (idle loopback)
-        assert len(gpi) >= 0.9 * len(rec) and len(rec) > 50
-        off = _boot_to_team(out / f"vehicle_{vid}.tlog", vid)
-        rows = np.loadtxt(out / f"vehicle_{vid}.csv", delimiter=",", skiprows=1, usecols=(0, 1, 2))
-        errs = []
-        for m in gpi:
-            t = m.time_boot_ms * 1e-3 + off - t0
-            if not rows[0, 0] <= t <= rows[-1, 0]:
-                continue
-            p = team.to_ned(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
-            ref = [np.interp(t, rows[:, 0], rows[:, j]) for j in (1, 2)]
-            errs.append(np.hypot(p[0] - ref[0], p[1] - ref[1]))
+        assert len(gpi) >= 0.9 * n_recorded and n_recorded > 50
         assert len(errs) > 50, vid
         # 1e-7 deg and the 0.2 s step interpolation at 0.9 m/s: centimetres
         assert np.max(errs) < 0.15, (vid, np.max(errs))
