@@ -36,7 +36,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radio-delay", type=float, default=0.0, help="team-link latency [s]")
     p.add_argument("--key", default=None, help="team signing key file")
     p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
-    p.add_argument("--ready-timeout", type=float, default=90.0)
+    p.add_argument(
+        "--ready-timeout", type=float, default=None, help="[s] (default 90, 180 with --fleet)"
+    )
     p.add_argument("--airborne", action="store_true", help="SITL vehicles start in the air")
     p.add_argument("--fleet", default=None, help="fleet TOML: fly these autopilots, no emulator")
     p.add_argument("--gcs", default=None, help="forward every autopilot to udpout:HOST:PORT")
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             radio_delay_s=a.radio_delay,
             key_file=a.key,
             setpoint_mode=a.setpoint,
-            ready_timeout_s=a.ready_timeout,
+            ready_timeout_s=a.ready_timeout or (180.0 if a.fleet else 90.0),
             airborne=a.airborne,
             fleet=a.fleet,
             gcs=a.gcs,
