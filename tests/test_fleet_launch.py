@@ -139,3 +139,33 @@ def test_fleet_launch_over_tcp_to_ardupilot_style_autopilots(tmp_path):
     assert res.summary["launch"]["flavour"] == "ardupilot"
     for vid in (1, 2, 3):
         assert len((res.out / f"vehicle_{vid}.csv").read_text().splitlines()) == 31
+
+
+@pytest.mark.slow
+def test_fleet_sysids_that_differ_from_the_vehicle_ids(tmp_path):
+    """Autopilots with sysids 7, 8, 9 fly vehicles 1, 2, 3 (the fleet file says so): the run
+    directory reads each vehicle's positions from its own autopilot's sysid."""
+    from tests.fleet_helpers import shifted_config
+    from tools.launch import launch
+
+    base = free_port_range(3)
+    ids = {f"[[vehicles]]\nid = {i}\n": f"[[vehicles]]\nid = {i + 6}\n" for i in (1, 2, 3)}
+    emu_cfg = shifted_config(tmp_path / "emu.toml", replace=ids)
+    emu = start_emulator(emu_cfg, tmp_path / "emu.log", "--base-port", str(base))
+    urls = [f"udpin:127.0.0.1:{base + i}" for i in range(3)]
+    fleet = fleet_file(tmp_path / "f.toml", urls, sysids=[7, 8, 9])
+    try:
+        res = launch(
+            THREE, tmp_path / "run", duration_s=4.0, team_port=free_port_range(3), fleet=fleet,
+            ready_timeout_s=120.0,
+        )  # fmt: skip
+    finally:
+        stop(emu)
+    assert res.exit_codes == {1: 0, 2: 0, 3: 0}
+    rows = {
+        vid: np.loadtxt(res.out / f"vehicle_{vid}.csv", delimiter=",", skiprows=1, usecols=(2,))
+        for vid in (1, 2, 3)
+    }
+    # each vehicle's east position is its own start's (-9.14, 0, 9.14 m), not another's
+    for vid, east in ((1, -9.144), (2, 0.0), (3, 9.144)):
+        assert np.all(np.isfinite(rows[vid])) and abs(rows[vid][0] - east) < 0.5, vid
