@@ -103,6 +103,10 @@ def test_link_urls_that_may_share_a_fleet():
     assert not c.clashes_with(d)
     assert parse_link_url("udpin:0.0.0.0:14540").clashes_with(parse_link_url("udp::14540"))
     assert parse_link_url("COM3,57600") == LinkAddress("serial", "COM3", 57600)
+    with pytest.raises(ValueError, match="serial device path without ':'"):
+        parse_link_url("/dev/serial/by-path/pci-0000:00:14.0-usb-0:1:1.0-port0,921600")
+    with pytest.raises(ValueError, match="unknown scheme 'udpinn'"):
+        parse_link_url("udpinn:127.0.0.1:14540")
     for bad in ("", " udpin:127.0.0.1:14540", "udpin:127.0.0.1", "ttyUSB0,57600", "/dev/x"):
         with pytest.raises(ValueError, match="pymavlink URL"):
             parse_link_url(bad)

@@ -100,6 +100,16 @@ def parse_link_url(url: str) -> LinkAddress:
         raise ValueError(expected)
     if u.lower().endswith((".tlog", ".mavlink", ".raw")):
         raise ValueError(expected + " (a log file cannot fly)")
+    if u.startswith(("/dev/", "COM")):
+        device, sep, baud_s = u.partition(",")
+        if ":" in device:
+            raise ValueError(
+                f"{expected}; a serial device path without ':' (pymavlink would read it as "
+                "HOST:PORT: use its /dev/serial/by-id/ link)"
+            )
+        if not sep or not baud_s.isdigit() or int(baud_s) <= 0:
+            raise ValueError(f"{expected}; the baud rate must be a positive integer")
+        return LinkAddress("serial", device, int(baud_s))
     head, sep, rest = u.partition(":")
     if sep and head in _NET_SCHEMES:
         host, sep2, port_s = rest.rpartition(":")
@@ -112,14 +122,9 @@ def parse_link_url(url: str) -> LinkAddress:
                 if not all(p.isalnum() or p == "-" for p in host.replace(".", "")):
                     raise ValueError(f"{expected}; bad host {host!r}") from None
         return LinkAddress(head, host or "0.0.0.0", int(port_s))
-    if sep:  # "udpinn:..." or "COM3:..." with a colon: not a scheme we know
+    if sep:  # "udpinn:..." with a colon: not a scheme we know
         raise ValueError(f"{expected}; unknown scheme {head!r}")
-    device, sep, baud_s = u.partition(",")
-    if not device.startswith(("/dev/", "COM")) or not sep:
-        raise ValueError(expected)
-    if not baud_s.isdigit() or int(baud_s) <= 0:
-        raise ValueError(f"{expected}; the baud rate must be a positive integer")
-    return LinkAddress("serial", device, int(baud_s))
+    raise ValueError(expected)
 
 
 def load_fleet(path: str | Path, scenario: Scenario) -> Fleet:
