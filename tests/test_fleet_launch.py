@@ -49,9 +49,12 @@ def fleet_run(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("fleet")
     base = free_port_range(3)
+    # the config's own plant (what `formation launch` gives its emulator): this test is about
+    # the launcher, not about how a stack's drag slows the formation (issue 12 item 4)
     emu = start_emulator(
-        THREE, tmp / "emulator.log", "--base-port", str(base), "--status", str(tmp / "emu.json")
-    )
+        THREE, tmp / "emulator.log", "--base-port", str(base), "--status", str(tmp / "emu.json"),
+        "--tau", "0",
+    )  # fmt: skip
     fleet = fleet_file(tmp / "fleet.toml", [f"udpin:127.0.0.1:{base + i}" for i in range(3)])
     gcs_port = free_udp_port()
     gcs = GroundStation(gcs_port)
