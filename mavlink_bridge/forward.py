@@ -7,6 +7,10 @@ companion itself) is copied as raw bytes, unchanged (sysid, sequence numbers and
 ground-station address. With every companion of a team forwarding to the same address,
 QGroundControl or MAVProxy there shows the whole team (``formation launch --gcs``).
 
+Frames addressed to the vehicle's own system (``target_system`` = its sysid: the command
+acknowledgements the autopilot sends the companion, say) are not forwarded, as a router would
+not: the ground station did not ask for them.
+
 The forward must never delay the control loop: a non-blocking UDP socket, one ``sendto`` per
 frame, and a frame that cannot be sent at once (socket buffer full, no route, ICMP error) is
 dropped and counted. It is one-way: what the ground station sends back is not relayed to the
@@ -18,7 +22,10 @@ the forward rides the link's receive record hook, so it sees exactly what is rec
 
 from __future__ import annotations
 
+import re
 import socket
+import struct
+from functools import cache
 from typing import Any, Protocol
 
 __all__ = [
@@ -27,6 +34,7 @@ __all__ = [
     "GcsUrlError",
     "forward_link",
     "frame_source",
+    "frame_target",
     "parse_gcs_url",
 ]
 
@@ -100,9 +108,38 @@ def frame_source(frame: bytes) -> tuple[int, int] | None:
     return None
 
 
+@cache
+def _target_offset(msgid: int) -> int | None:
+    """Payload offset of ``target_system`` in message ``msgid``, None if it has none."""
+    from .connection import mavlink
+
+    cls = mavlink.mavlink_map.get(msgid)
+    if cls is None or "target_system" not in cls.ordered_fieldnames:
+        return None
+    tokens = re.findall(r"\d*[a-zA-Z?]", cls.unpacker.format.lstrip("<"))
+    k = cls.ordered_fieldnames.index("target_system")
+    return sum(struct.calcsize("<" + t) for t in tokens[:k])
+
+
+def frame_target(frame: bytes) -> int | None:
+    """``target_system`` of a raw MAVLink frame, None if its message has none (0 = broadcast).
+    MAVLink 2 trims trailing zero bytes off a payload: a byte beyond its end is 0."""
+    if len(frame) >= 10 and frame[0] == _V2:
+        start, msgid = 10, frame[7] | frame[8] << 8 | frame[9] << 16
+    elif len(frame) >= 6 and frame[0] == _V1:
+        start, msgid = 6, frame[5]
+    else:
+        return None
+    off = _target_offset(msgid)
+    if off is None:
+        return None
+    return frame[start + off] if off < frame[1] else 0
+
+
 class ForwardingSink:
     """A link record sink that passes every frame to ``inner`` (the tlog, may be None) and
-    forwards those not sent by ``own`` = (sysid, compid), i.e. what the link received."""
+    forwards those not sent by ``own`` = (sysid, compid), i.e. what the link received, unless
+    they are addressed to ``own``'s system."""
 
     def __init__(self, inner: _Sink | None, forward: GcsForward, own: tuple[int, int]) -> None:
         self.inner = inner
@@ -113,7 +150,7 @@ class ForwardingSink:
         if self.inner is not None:
             self.inner.write_frame(frame, *args, **kwargs)
         src = frame_source(frame)
-        if src is not None and src != self.own:
+        if src is not None and src != self.own and frame_target(frame) != self.own[0]:
             self.forward.send(frame)
 
 

@@ -14,6 +14,7 @@ from mavlink_bridge.forward import (
     GcsUrlError,
     forward_link,
     frame_source,
+    frame_target,
     parse_gcs_url,
 )
 from mavlink_bridge.testing import free_udp_port, link_pair
@@ -88,3 +89,25 @@ def test_gcs_urls_and_frame_headers():
     assert frame_source(bytes([0xFD, 9, 0, 0, 0, 7, 1, 0, 0, 0])) == (7, 1)
     assert frame_source(bytes([0xFE, 9, 0, 4, 191, 0])) == (4, 191)
     assert frame_source(b"\x00garbage") is None
+
+
+def test_frames_addressed_to_the_vehicles_own_system_stay_on_board():
+    """A router would not send the ground station the acks meant for the companion."""
+    companion, autopilot = link_pair(3, 3, compid_a=191, compid_b=1)
+    gcs, port = _gcs()
+    forward_link(companion, None, f"udpout:127.0.0.1:{port}")
+    ack_for_us = autopilot.mav.command_ack_encode(511, 0, 0, 0, 3, 191)
+    ack_for_gcs = autopilot.mav.command_ack_encode(511, 0, 0, 0, 255, 190)
+    broadcast = autopilot.mav.command_long_encode(0, 0, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+    for m in (ack_for_us, ack_for_gcs, broadcast):
+        autopilot.send(m)
+        assert companion.recv([m.get_type()], 2.0) is not None
+    got = [gcs.recv(300) for _ in range(2)]
+    assert got == [bytes(ack_for_gcs.get_msgbuf()), bytes(broadcast.get_msgbuf())]
+    assert frame_target(bytes(ack_for_us.get_msgbuf())) == 3
+    # MAVLink 2 trims the payload's trailing zeros: target 0 is then past its end
+    mav = autopilot.mav
+    assert frame_target(bytes(mav.command_ack_encode(511, 0).pack(mav))) == 0
+    assert frame_target(bytes(mav.heartbeat_encode(2, 12, 0, 0, 0).pack(mav))) is None
+    for link in (companion, autopilot, gcs):
+        link.close()
