@@ -678,9 +678,10 @@ def _parse_plant(
     where = {"tau_s": "model.inner_loop_tau_s", "wind_gust_m_s2": "sim.wind_gust"}
     where |= {"position_noise_m": "sim.position_noise", "velocity_noise_m_s": "sim.velocity_noise"}
     for k in legacy:
-        if k in given:
+        if k in given and given[k] != legacy[k]:
             raise ConfigError(
-                f"{src}: {where[k]}: given in [plant] too; expected it once (prefer [plant])"
+                f"{src}: {where[k]}: {legacy[k]!r} disagrees with [plant]'s {given[k]!r}; "
+                "expected one value (give it in [plant] only)"
             )
     values.update(legacy)
     values.update(given)

@@ -1,0 +1,82 @@
+"""[plant] (the truth) and the belief in [model]: parsing, presets, older keys, errors."""
+
+import copy
+import tomllib
+
+import pytest
+
+from companion.config import DEFAULT_CONFIG, FT, ConfigError, parse_scenario, plant_presets
+
+
+def _doc() -> dict:
+    return copy.deepcopy(tomllib.loads(DEFAULT_CONFIG.read_text()))
+
+
+def test_default_is_the_ideal_plant_and_the_controller_believes_it():
+    s = parse_scenario(_doc(), "x.toml")
+    assert s.plant.preset == "ideal" and s.plant.tau_s == 0.0
+    assert s.belief.plant == "same" and s.belief.ideal
+
+
+def test_presets_are_the_identified_stacks():
+    names = set(plant_presets())
+    assert {"ideal", "arducopter-4.5", "px4-sih-accel", "px4-sih-velff"} <= names
+    d = _doc()
+    d["plant"] = {"preset": "px4-sih-accel"}
+    s = parse_scenario(d, "x.toml")
+    assert s.plant.delay_s > 0 and s.plant.drag_per_s > 0
+    # belief "same": the controller plans with the preset's delay and drag
+    assert s.belief.delay_s == s.plant.delay_s and s.belief.drag_per_s == s.plant.drag_per_s
+
+
+def test_overrides_are_in_the_files_units_and_the_older_keys_still_work():
+    d = _doc()  # feet
+    d["plant"] = {"preset": "ideal", "tau_s": 0.2, "position_noise": 1.0, "wind_gust": 0.5}
+    s = parse_scenario(d, "x.toml")
+    assert s.plant.tau_s == 0.2
+    assert s.plant.position_noise_m == pytest.approx(FT)
+    assert s.plant.wind_gust_m_s2 == pytest.approx(0.5 * FT)
+    assert s.sim.position_noise_m == pytest.approx(FT)  # the sim flies the plant's noise
+    old = _doc()
+    old["model"]["inner_loop_tau_s"] = 0.3
+    old["sim"]["velocity_noise"] = 0.1
+    s = parse_scenario(old, "old.toml")
+    assert s.plant.tau_s == 0.3 and s.model.inner_loop_tau_s == 0.3
+    assert s.plant.velocity_noise_m_s == pytest.approx(0.1 * FT)
+    assert s.belief.tau_s == 0.3
+
+
+def test_belief_can_differ_from_the_plant():
+    d = _doc()
+    d["plant"] = {"tau_s": 0.3}
+    d["model"]["plant"] = "ideal"
+    s = parse_scenario(d, "x.toml")
+    assert s.plant.tau_s == 0.3 and s.belief.ideal  # the paper's controller on a lagged plant
+    d["model"]["plant"] = "same"
+    d["model"]["tau_s"] = 0.25
+    d["model"]["kappa_sigma"] = 2.0
+    s = parse_scenario(d, "x.toml")
+    assert s.belief.tau_s == 0.25 and s.belief.kappa_sigma == 2.0
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (lambda d: d.setdefault("plant", {}).update(preset="px5"), "plant.preset"),
+        (lambda d: d.setdefault("plant", {}).update(tau_s=-1.0), "plant.tau_s"),
+        (lambda d: d.setdefault("plant", {}).update(delay_s="0.1"), "plant.delay_s"),
+        (lambda d: d.setdefault("plant", {}).update(lag=0.1), "plant.lag"),
+        (lambda d: d["model"].update(plant="px5"), "model.plant"),
+        (lambda d: d["model"].update(kappa_sigma=0.0), "model.kappa_sigma"),
+        (
+            lambda d: (d["model"].update(inner_loop_tau_s=0.1), d.update(plant={"tau_s": 0.2})),
+            "model.inner_loop_tau_s",
+        ),
+    ],
+)
+def test_errors_name_the_file_and_the_key(edit, key):
+    d = _doc()
+    edit(d)
+    with pytest.raises(ConfigError) as e:
+        parse_scenario(d, "bad.toml")
+    assert str(e.value).startswith(f"bad.toml: {key}")
