@@ -101,8 +101,12 @@ def identify_belief(
     ]
     best = None
     for x0 in starts:
-        r = minimize(cost, np.array(x0, dtype=float), method="Nelder-Mead",
-                     options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600})
+        r = minimize(
+            cost,
+            np.array(x0, dtype=float),
+            method="Nelder-Mead",
+            options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600},
+        )
         if best is None or r.fun < best.fun:
             best = r
     theta = np.maximum(best.x, 0.0)
