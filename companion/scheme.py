@@ -77,7 +77,10 @@ class StepReason(enum.Enum):
 class PeerInfo:
     """What vehicle i knows of a peer, in the team frame, already dead-reckoned to now.
 
-    x : (2 n_axes,) [pos; vel]; r_e_pos_m : (n_axes,) its emergency reference if in emergency.
+    x : (2 n_axes,) [pos; vel], or its whole belief state (nx,) when the peer shares it (the
+    in-process sim does; over MAVLink only positions and velocities travel and the further
+    states are predicted as 0, see :mod:`companion.robust_design`); r_e_pos_m : (n_axes,) its
+    emergency reference if in emergency.
     """
 
     id: int
@@ -102,8 +105,8 @@ class StepResult:
     solve_time_s: float
     next_pos_m: np.ndarray  # (n_axes,) predicted position one period ahead (broadcast)
     stale_peers: tuple[int, ...] = ()
-    # (2 n_axes,) state to broadcast one period ahead: the plan's nominal x_1 (robust mode) or
-    # the predicted estimate in emergency; None outside robust mode (the measured state is sent)
+    # (nx,) state to broadcast one period ahead: the plan's nominal x_1 (robust mode) or the
+    # predicted estimate in emergency; None outside robust mode (the measured state is sent)
     next_state: np.ndarray | None = None
     recovery: str = "normal"  # dead-lock recovery directive (companion/recovery.py)
     recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
@@ -405,7 +408,7 @@ class VehicleScheme:
         if boxes:
             obstacles = np.concatenate([obstacles, np.stack(boxes)])
         k = len(nbrs)
-        nx = self.params.n_states  # further belief states of a peer are not broadcast: 0
+        nx = self.params.n_states  # a peer's further states: as shared, else 0
         r_e = np.zeros((k, nx))
         x_nb = np.zeros((k, nx))
         for a, p in enumerate(nbrs):
