@@ -37,6 +37,7 @@ __all__ = [
     "PlantConfig",
     "BeliefConfig",
     "plant_presets",
+    "IDENTIFIED_BELIEFS",
     "load_scenario",
     "parse_scenario",
     "DEFAULT_CONFIG",
@@ -688,6 +689,28 @@ def _parse_plant(
     return PlantConfig(preset=preset, **values)
 
 
+# The flight behaviour of each identified stack as the belief model sees it: delay, lag and
+# drag fitted to the preset's response to plan-like acceleration commands, and the largest
+# per-period acceleration residual as the bounded model error (companion/identify.py;
+# regenerate with `python -m companion.identify`, checked by tests/test_identify.py).
+IDENTIFIED_BELIEFS: dict[str, dict[str, float]] = {
+    "arducopter-4.5": {
+        "delay_s": 0.1007,
+        "tau_s": 0.0263,
+        "drag_per_s": 0.0231,
+        "model_error_m_s2": 0.2088,
+    },
+    "px4-sih-accel": {
+        "delay_s": 0.1488,
+        "tau_s": 0.0,
+        "drag_per_s": 0.4543,
+        "model_error_m_s2": 0.1186,
+    },
+}
+IDENTIFIED_BELIEFS["px4-sih-velff"] = dict(IDENTIFIED_BELIEFS["px4-sih-accel"])
+_DYNAMICS = ("delay_s", "tau_s", "drag_per_s")
+
+
 def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     """``[model]``'s belief: ``plant = "same"`` (the [plant] values), a preset name, or
     "ideal"; any key given in [model] overrides."""
@@ -696,9 +719,14 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     fields = [f for f in BeliefConfig.__dataclass_fields__ if f not in ("plant", "kappa_sigma")]
     if name == "same":
         base = {f: getattr(plant, f) for f in fields}
+        ident = IDENTIFIED_BELIEFS.get(plant.preset)
+        preset_dyn = presets.get(plant.preset, {})
+        if ident and all(getattr(plant, f) == preset_dyn.get(f, 0.0) for f in _DYNAMICS):
+            base.update(ident)  # the preset's own dynamics: its identified flight behaviour
     elif name in presets:
         p = PlantConfig(preset=name, **presets[name])
         base = {f: getattr(p, f) for f in fields}
+        base.update(IDENTIFIED_BELIEFS.get(name, {}))
     else:
         raise ConfigError(
             f'{src}: model.plant: expected "same" or one of {sorted(presets)}, got {name!r}'

@@ -68,17 +68,23 @@ def flight_record(
 
 def _residuals(theta: np.ndarray, period_s: float, cmd, P, V) -> np.ndarray:
     """Per-period acceleration residual of the belief ``theta = (delay, tau, drag)``: the belief
-    steps from the plant's (p, v) with its own further states."""
+    steps from the plant's (p, v) with its own further states (which depend on the commands
+    only, so they are one linear filter of the command sequence)."""
+    from scipy.signal import dlsim
+
     inner = InnerLoop(*[max(0.0, float(t)) for t in theta])
     ax = axis_model(period_s, inner)
-    xi = np.zeros(ax.dim)
-    res = np.empty(len(cmd))
-    for k, u in enumerate(cmd):
-        xi[0], xi[1] = P[k], V[k]
-        nxt = ax.A @ xi + ax.B * u
-        res[k] = (V[k + 1] - nxt[1]) / period_s
-        xi = nxt
-    return res
+    ex = list(ax.extra)
+    if ex:
+        Ae = ax.A[np.ix_(ex, ex)]
+        Be = ax.B[ex][:, None]
+        _, _, xe = dlsim((Ae, Be, np.eye(len(ex)), np.zeros((len(ex), 1)), period_s), cmd)
+        xe = np.asarray(xe).reshape(len(cmd), len(ex))
+        extra_term = xe @ ax.A[1, ex]
+    else:
+        extra_term = np.zeros(len(cmd))
+    v_next = ax.A[1, 0] * P[:-1] + ax.A[1, 1] * V[:-1] + extra_term + ax.B[1] * cmd
+    return (V[1:] - v_next) / period_s
 
 
 def identify_belief(
@@ -113,3 +119,22 @@ def identify_belief(
     r = _residuals(theta, period_s, cmd, P, V)[warm:]
     inner = InnerLoop(*[round(float(t), 4) for t in theta])
     return BeliefFit(inner, float(np.max(np.abs(r))), float(np.sqrt(np.mean(r**2))), len(r))
+
+
+def main() -> int:  # pragma: no cover - regenerates companion.config.IDENTIFIED_BELIEFS
+    from companion.plant import PRESETS
+
+    for name, params in PRESETS.items():
+        if params.is_ideal:
+            continue
+        f = identify_belief(params, 0.2, 0.6096)
+        print(
+            f"{name}: delay_s {f.inner.delay_s:.4f}, tau_s {f.inner.tau_s:.4f}, drag_per_s "
+            f"{f.inner.drag_per_s:.4f}, model_error_m_s2 {f.model_error_m_s2:.4f} "
+            f"(rms {f.rms_m_s2:.4f}, {f.periods} periods)"
+        )
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

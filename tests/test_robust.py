@@ -218,3 +218,34 @@ def test_tube_with_the_belief_as_nominal_covers_model_error_and_gust_samples():
             zeta = ax.A @ zeta + ax.B * v
             worst = max(worst, abs(xi[0] - zeta[0]))
     assert 0 < worst <= t.e_pos_m
+
+
+def test_belief_model_matches_the_plant_step_response_of_the_identified_stacks():
+    """The augmented model P_i(t) plans with (the identified belief of each stack) against the
+    plant truth that sim and SITL fly, on the shared step test (1 m/s^2 4 s, -1 4 s, 0 4 s),
+    started from hover and re-anchored at the plant's state every period as in flight."""
+    from companion.config import IDENTIFIED_BELIEFS
+    from companion.plant import PRESETS, Plant
+
+    Ts, sub = 0.2, 20
+    cmds = [0.6] * 20 + [-0.6] * 20 + [0.0] * 20
+    for name, ident in IDENTIFIED_BELIEFS.items():
+        params = PRESETS[name]
+        inner = InnerLoop(ident["delay_s"], ident["tau_s"], ident["drag_per_s"])
+        errs = {}
+        for label, ax in (("belief", axis_model(Ts, inner)), ("di", axis_model(Ts, InnerLoop()))):
+            plant = Plant(params, np.zeros((1, 2)), np.zeros((1, 2)), Ts / sub)
+            xi = np.zeros(ax.dim)
+            worst = 0.0
+            for u in cmds:
+                xi[0], xi[1] = plant.p[0, 0], plant.v[0, 0]
+                xi = ax.A @ xi + ax.B * u
+                for _ in range(sub):
+                    plant.step(np.array([[u, 0.0]]))
+                # one-period prediction error, as an acceleration
+                worst = max(worst, abs(plant.v[0, 0] - xi[1]) / Ts)
+            errs[label] = worst
+        # the belief stays within the model error its tube is sized for; ignoring the inner
+        # loop is worse than that bound
+        assert errs["belief"] <= ident["model_error_m_s2"] + 1e-9, (name, errs)
+        assert errs["di"] > ident["model_error_m_s2"], (name, errs)

@@ -1,0 +1,24 @@
+"""The identified beliefs of companion.config.IDENTIFIED_BELIEFS are what the fit gives."""
+
+import pytest
+
+from companion.config import IDENTIFIED_BELIEFS
+from companion.identify import identify_belief
+from companion.plant import PRESETS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["arducopter-4.5", "px4-sih-accel"])
+def test_identified_beliefs_are_reproduced_by_the_fit(name):
+    fit = identify_belief(PRESETS[name], 0.2, 0.6096)
+    ref = IDENTIFIED_BELIEFS[name]
+    assert fit.inner.delay_s == pytest.approx(ref["delay_s"], abs=0.01)
+    assert fit.inner.tau_s == pytest.approx(ref["tau_s"], abs=0.01)
+    assert fit.inner.drag_per_s == pytest.approx(ref["drag_per_s"], abs=0.02)
+    assert fit.model_error_m_s2 <= ref["model_error_m_s2"] * 1.05
+    assert fit.rms_m_s2 < 0.5 * fit.model_error_m_s2
+
+
+def test_ideal_plant_needs_no_fit():
+    fit = identify_belief(PRESETS["ideal"], 0.2, 0.6)
+    assert fit.inner.ideal and fit.model_error_m_s2 == 0.0
