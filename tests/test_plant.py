@@ -218,3 +218,55 @@ def test_a_guided_timeout_brakes_within_the_same_sub_mode():
     a.step(np.zeros((2, 2)), np.zeros((2, 2)), reinit=np.array([False, True]))
     assert a.v_r[0, 0] > a.v_r[1, 0] + 1e-3 or not np.allclose(a.integ[0], a.integ[1])
     assert np.allclose(a.v_r[1], a.v[1] + a.a_r[1] * 0.01, atol=0.05)
+
+
+def test_plant_steps_like_the_old_sim_with_lag_and_gust():
+    # companion.team's former step_plant (kept for companion.centralized) with the same draws
+    import dataclasses
+
+    from companion.team import plant_model, step_plant
+    from tests.scenarios import build
+
+    s = build([[0.0, 0.0], [10.0, 0.0]], [[0.0, 0.0], [10.0, 0.0]], duration_s=1.0)
+    s = dataclasses.replace(s, model=dataclasses.replace(s.model, inner_loop_tau_s=0.3))
+    sub, ts, gust = 10, s.model.period_s, 0.2
+    old = plant_model(s, sub)
+    x = np.zeros((2, old.n_states))
+    x[1, 0] = 10.0
+    plant = Plant(
+        PlantParams(tau_s=0.3, wind_gust_m_s2=gust, bound_sigma=50.0),
+        x[:, :2].copy(),
+        x[:, 2:4].copy(),
+        ts / sub,
+    )
+    ra, rb = np.random.default_rng(9), np.random.default_rng(9)
+    for u in np.random.default_rng(1).uniform(-1, 1, (30, 2, 2)):
+        x, _ = step_plant(old, x, u, 10.0, gust, ra, sub)
+        plant.update_wind(rb, ts)
+        for _ in range(sub):
+            plant.step(u)
+    np.testing.assert_allclose(np.hstack([plant.p, plant.v, plant.a]), x, rtol=0, atol=1e-12)
+
+
+def test_run_team_flies_the_plant_it_is_given_and_maps_the_legacy_keys():
+    import dataclasses
+
+    from companion.team import plant_params_from_scenario, run_team
+    from tests.scenarios import build
+
+    s = build(
+        [[0.0, 0.0], [10.0, 0.0]],
+        [[10.0, 2.0], [0.0, -2.0]],
+        duration_s=3.0,
+        rhc={"time_limit_s": 30.0},  # a limit that never binds: the solver is deterministic
+    )
+    lagged = dataclasses.replace(s, model=dataclasses.replace(s.model, inner_loop_tau_s=0.3))
+    pp = plant_params_from_scenario(lagged)
+    assert pp.tau_s == 0.3 and pp.wind_tau_s == 0.0 and pp.preset == "legacy-lag"
+    a = run_team(lagged)
+    b = run_team(s, plant=PlantParams(tau_s=0.3))
+    np.testing.assert_array_equal(a.fine_pos_m, b.fine_pos_m)
+    c = run_team(s)
+    assert not np.array_equal(a.fine_pos_m, c.fine_pos_m)  # the lag is flown
+    ideal = run_team(s, plant=PRESETS["ideal"])
+    np.testing.assert_array_equal(ideal.fine_pos_m, c.fine_pos_m)
