@@ -449,6 +449,7 @@ class Autopilot:
 
     def _disarm(self) -> None:
         self.armed = False
+        self.failsafe = False  # a failsafe landing ends on the ground
         self.fleet.motors_on[self.i] = False
         self.control = "idle"
         self.active_target = None
