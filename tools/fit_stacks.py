@@ -306,13 +306,52 @@ def report(name: str, params: PlantParams, cases: list[Case], out=sys.stdout) ->
     return rms
 
 
+def team_lag(params: PlantParams, seconds: float = 120.0, seed: int = 0) -> tuple[float, float]:
+    """The first-order lag that best maps commanded to measured acceleration in a team-like
+    flight: a companion's P loop at 5 Hz (gain 1/s, +-1 m/s^2) around a slowly varying velocity
+    near the formation's 0.9 m/s, with 0.3 m/s^2 of command noise. Returns (lag_s, residual)."""
+    rng = np.random.default_rng(seed)
+    ts, dt = 0.2, DT_S
+    plant = Plant(params, np.zeros((1, 2)), np.zeros((1, 2)), dt)
+    vs, us = [], []
+    for k in range(int(seconds / ts)):
+        t = k * ts
+        v_ref = np.array([0.9 + 0.5 * math.sin(0.3 * t), 0.5 * math.cos(0.2 * t)])
+        u = np.clip(v_ref - plant.v[0] + rng.normal(0, 0.3, 2), -1.0, 1.0)
+        for _ in range(int(round(ts / dt))):
+            plant.step(u[None, :])
+            vs.append(plant.v[0].copy())
+            us.append(u)
+    acc = np.gradient(np.array(vs), dt, axis=0)
+    us = np.array(us)
+    best = (0.0, math.inf)
+    for tau in np.arange(0.0, 0.6, 0.01):
+        k1 = math.exp(-dt / tau) if tau > 0 else 0.0
+        a, f = np.zeros(2), np.empty_like(us)
+        for i, x in enumerate(us):
+            a = k1 * a + (1 - k1) * x
+            f[i] = a
+        e = float(np.sqrt(np.mean((f - acc) ** 2)))
+        if e < best[1]:
+            best = (float(tau), e)
+    return best
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m tools.fit_stacks", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--no-fit", action="store_true", help="only evaluate the presets")
+    ap.add_argument(
+        "--team-lag", action="store_true", help="the presets' apparent lag in a team-like flight"
+    )
     args = ap.parse_args(argv)
+    if args.team_lag:
+        for name in ("arducopter-4.5", "px4-sih-accel", "ideal"):
+            lag, res = team_lag(PRESETS[name])
+            print(f"{name}: commanded-to-measured acceleration lag {lag:.2f} s (rms {res:.3f})")
+        return 0
     ardu = arducopter_cases(args.data)
     px4 = [px4_case(args.data)]
     if args.no_fit:
