@@ -591,3 +591,25 @@ def test_airborne_start_cruises_at_the_config_state_until_a_client_takes_over():
         np.testing.assert_allclose(w.state(vc.id)[1], [0.0, 1.0, 0.0], atol=1e-3)
     finally:
         w.close()
+
+
+def test_sitl_command_plant_flag_is_checked(capsys):
+    from tools.sitl_cmd import main
+
+    assert main(["--plant", "nope"]) == 2
+    assert "unknown plant 'nope'" in capsys.readouterr().err
+    assert main(["--plant", "ideal", "--tau", "0.1"]) == 2
+    assert "need --plant legacy" in capsys.readouterr().err
+
+
+def test_default_world_flies_the_identified_stack_and_ideal_is_one_argument_away():
+    w = _world("px4", plant=None)
+    try:
+        assert w.fleet.plant_params.preset == "px4-sih-accel"
+    finally:
+        w.close()
+    w = _world("ardupilot", plant="ideal")
+    try:
+        assert w.fleet.plant_params.is_ideal
+    finally:
+        w.close()
