@@ -427,12 +427,13 @@ class Plant:
             self._vel_mode = np.where(re, vel_mode, self._vel_mode)
             self.p_r += self.v_r * dt + 0.5 * self.a_r * dt * dt
             self.v_r += self.a_r * dt
-            target = np.where(
-                vel_mode,
-                _sqrt_shaper(v_sp - self.v_r, P.brake_accel_m_s2, P.jerk_limit_m_s3, dt, hz)
-                + accel,
-                accel,
-            )
+            if vel_mode.any():
+                shaped = _sqrt_shaper(
+                    v_sp - self.v_r, P.brake_accel_m_s2, P.jerk_limit_m_s3, dt, hz
+                )
+                target = np.where(vel_mode, shaped + accel, accel)
+            else:  # acceleration setpoints only (the common offboard case)
+                target = accel
             if P.jerk_limit_m_s3 > 0:
                 self.a_r = self.a_r + _limit_norm(target - self.a_r, P.jerk_limit_m_s3 * dt, hz)
             else:
