@@ -695,16 +695,16 @@ def _parse_plant(
 # regenerate with `python -m companion.identify`, checked by tests/test_identify.py).
 IDENTIFIED_BELIEFS: dict[str, dict[str, float]] = {
     "arducopter-4.5": {
-        "delay_s": 0.1007,
-        "tau_s": 0.0263,
-        "drag_per_s": 0.0231,
-        "model_error_m_s2": 0.2088,
+        "delay_s": 0.0976,
+        "tau_s": 0.0662,
+        "drag_per_s": 0.0099,
+        "model_error_m_s2": 0.1829,
     },
     "px4-sih-accel": {
-        "delay_s": 0.1488,
-        "tau_s": 0.0,
-        "drag_per_s": 0.4543,
-        "model_error_m_s2": 0.1186,
+        "delay_s": 0.1110,
+        "tau_s": 0.0492,
+        "drag_per_s": 0.5606,
+        "model_error_m_s2": 0.0958,
     },
 }
 IDENTIFIED_BELIEFS["px4-sih-velff"] = dict(IDENTIFIED_BELIEFS["px4-sih-accel"])

@@ -8,7 +8,8 @@ belief that P_i(t) plans with must be the *flight* behaviour, and whatever it st
 becomes a bounded model error in the tube (:mod:`companion.robust`).
 
 :func:`identify_belief` flies the plant preset at the control period with plan-like commands
-(a seeded random walk of waypoints tracked by a PD law within the nominal acceleration), fits
+(a seeded random walk of waypoints tracked by a PD law within the nominal acceleration, and
+every fifth 4-s window full reversals between the acceleration limits, the worst a plan does), fits
 ``(delay_s, tau_s, drag_per_s)`` of :func:`companion.robust.axis_model` by least squares on the
 velocity response (the belief simulated from the plant's measured positions and velocities
 every period, its further states carried over), and reports the largest per-period
@@ -57,8 +58,10 @@ def flight_record(
     goal = 0.0
     for k in range(periods):
         if k % 15 == 0:
-            goal = P[k] + rng.uniform(-4.0, 4.0)
+            goal = P[k] + rng.uniform(-12.0, 12.0)  # speeds up to the nominal limits
         u = float(np.clip(0.4 * (goal - P[k]) - 1.0 * V[k], -a_max_m_s2, a_max_m_s2))
+        if (k // 20) % 5 == 4:  # every fifth 4-s window: full reversals, the worst a plan does
+            u = a_max_m_s2 if (k // 5) % 2 == 0 else -a_max_m_s2
         cmd[k] = u
         for _ in range(substeps):
             plant.step(np.array([[u, 0.0]]))
