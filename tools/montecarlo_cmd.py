@@ -1,134 +1,73 @@
-"""``formation montecarlo [CONFIG] --runs N --seed S --out DIR [--jobs J] [--duration S]``.
+"""``formation montecarlo [CONFIG | --campaign FILE] --runs N --seed S --out DIR [--jobs J]
+[--duration S] [--engine local|dask [--scheduler ADDRESS]]`` and ``formation montecarlo
+--report DIR``.
 
 Flies N scenarios randomized from CONFIG (:func:`companion.randomize.randomize`, "the default
-randomization") in parallel processes and writes
+randomization") or as a campaign file describes (:mod:`tools.campaign_spec`: base scenario,
+randomization ranges, plant presets, runs, duration, seed; flags override the file), on a
+local process pool or on Dask (:mod:`tools.campaign_engine`), and writes
 
+    DIR/results.sqlite           one row per finished run, written as it lands
+                                 (:mod:`tools.campaign_store`); rerunning the same command
+                                 flies only the runs that are missing
     DIR/runs/<k>/summary.json    per-run summary (DESIGN §1) + the run's index, seed, status
     DIR/runs/<k>/scenario.toml   the randomized scenario (``formation sim`` flies it again)
     DIR/runs/<k>/traceback.txt   only for a run that raised (recorded failed; the campaign goes on)
     DIR/aggregate.json           collisions, separation distribution, emergency and completion
                                  rates, pooled solve-time percentiles, deadline miss rate
+                                 (and the same per plant preset under "plants" in a sweep)
     DIR/montecarlo.png           min-separation histogram with the collision line, emergencies
 
-With ``--save-runs`` every run directory also gets the vehicle CSVs and design.json, so that
-``formation report DIR/runs/<k>`` draws it. Run k's scenario depends only on (CONFIG, S, k) and
-the randomization options, not on J. Exit status: 0; 3 if any run collided; 1 if a run failed
-(and none collided); 2 on a bad config.
+In a plant sweep run k of preset P is ``DIR/runs/<P>/<k>`` (and ``montecarlo_<P>.png``). With
+``--save-runs`` every run directory also gets the vehicle CSVs and design.json, so that
+``formation report DIR/runs/<k>`` draws it. Run k's scenario depends only on (base, options,
+seed, k, preset), not on the engine or the number of workers. ``--report DIR`` rebuilds
+aggregate.json and the plots from the table without flying. Exit status: 0; 3 if any run
+collided; 1 if a run failed or is missing (and none collided); 2 on a bad config or argument.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
-import multiprocessing
-import os
 import sys
 import time
-import traceback
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from companion.config import DEFAULT_CONFIG, ConfigError, Scenario, load_scenario
-from companion.randomize import RandomizeOptions, randomize, scenario_toml
+from companion.randomize import RandomizeOptions
+from tools.campaign_engine import ENGINES, RECORD_KEYS, Progress, execute
+from tools.campaign_spec import (
+    CampaignSpec,
+    load_campaign,
+    randomized_scenario,
+    run_seed_sequence,
+)
+from tools.campaign_store import CampaignError, CampaignStore
 
 log = logging.getLogger(__name__)
 
-__all__ = ["run_campaign", "aggregate", "run_seed_sequence", "randomized_scenario", "main"]
+__all__ = [
+    "run_campaign",
+    "run_spec",
+    "report",
+    "aggregate",
+    "run_seed_sequence",
+    "randomized_scenario",
+    "main",
+]
 
 EXIT_COLLISION = 3
 EXIT_FAILED = 1
 
-# summary keys copied into the per-run record the aggregate is computed from
-_RECORD_KEYS = (
-    "collisions",
-    "collision_pairs",
-    "min_separation_m",
-    "collision_distance_m",
-    "obstacle_intrusions",
-    "emergency_events",
-    "emergency_steps",
-    "time_to_formation_s",
-    "deadline_misses",
-    "steps",
-    "vehicles",
-    "duration_s",
-    "deadlock_recoveries",
-)
-
-
-def run_seed_sequence(seed: int, k: int) -> np.random.SeedSequence:
-    """The seed sequence of run ``k`` of a campaign seeded ``seed`` (independent of the others
-    and of the number of processes)."""
-    return np.random.SeedSequence(entropy=seed, spawn_key=(k,))
-
-
-def randomized_scenario(
-    base: Scenario, seed: int, k: int, options: RandomizeOptions | None = None
-) -> Scenario:
-    """Run ``k``'s scenario: ``randomize`` with run ``k``'s generator, named ``<base>_mc<k>``."""
-    rng = np.random.default_rng(run_seed_sequence(seed, k))
-    s = randomize(base, rng, options)
-    name = f"{base.name}_mc{k}"
-    return replace(s, name=name, source=f"{base.source}#mc{seed}/{k}", raw={**s.raw, "name": name})
-
-
-def _run_one(
-    base: Scenario,
-    seed: int,
-    k: int,
-    options: RandomizeOptions | None,
-    duration_s: float | None,
-    run_dir: str,
-    save_run: bool,
-    fly: Callable | None = None,
-) -> dict:
-    """Worker: randomize, fly, summarize, write. Never raises: a failure is a record."""
-    d = Path(run_dir)
-    d.mkdir(parents=True, exist_ok=True)
-    rec: dict = {"run": k, "status": "failed"}
-    t0 = time.perf_counter()
-    try:
-        scenario = randomized_scenario(base, seed, k, options)
-        rec["sim_seed"] = scenario.sim.seed
-        (d / "scenario.toml").write_text(scenario_toml(scenario))
-        from companion.team import run_team, summarize
-
-        run = (fly or run_team)(scenario, duration_s=duration_s)
-        summary = summarize(run)
-        wall = time.perf_counter() - t0
-        summary.update({"run": k, "status": "ok", "campaign_seed": seed, "wall_time_s": wall})
-        if save_run:
-            from tools.sim_cmd import write_run
-
-            write_run(run, summary, d)  # keeps our scenario.toml: the source is not a file
-        (d / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        solved = np.array([[r != "bad_state" for r in row] for row in run.reason], dtype=bool)
-        rec.update({key: summary.get(key) for key in _RECORD_KEYS})
-        rec.update(
-            status="ok",
-            emergency_any=bool(summary["emergency_events"] > 0),
-            solve_ms=run.solve_ms[solved].astype(np.float32) if solved.size else np.zeros(0),
-            wall_time_s=wall,
-        )
-    except Exception as e:  # noqa: BLE001 - a failed run is recorded, the campaign goes on
-        tb = traceback.format_exc()
-        (d / "traceback.txt").write_text(tb)
-        err = f"{type(e).__name__}: {e}"
-        rec.update(error=err, wall_time_s=time.perf_counter() - t0)
-        (d / "summary.json").write_text(
-            json.dumps(
-                {"run": k, "status": "failed", "error": err, "campaign_seed": seed}, indent=2
-            )
-            + "\n"
-        )
-    return rec
+_RECORD_KEYS = RECORD_KEYS  # the per-run record's summary keys (tools.campaign_engine)
 
 
 def _pct(x: np.ndarray, q: float) -> float | None:
@@ -136,9 +75,13 @@ def _pct(x: np.ndarray, q: float) -> float | None:
 
 
 def aggregate(records: list[dict], *, seed: int, base_name: str, options: RandomizeOptions) -> dict:
-    """Campaign figures from the per-run records (sorted by run index). Timing (wall times) goes
-    under ``"timing"`` only, so the rest is deterministic for a fixed seed."""
-    records = sorted(records, key=lambda r: r["run"])
+    """Campaign figures from the per-run records (sorted by plant, run). Timing (wall times)
+    goes under ``"timing"`` only, so the rest is deterministic for a fixed seed."""
+    records = sorted(records, key=lambda r: (r.get("plant", ""), r["run"]))
+
+    def key(r: dict) -> dict:
+        return {"plant": r["plant"], "run": r["run"]} if r.get("plant") else {"run": r["run"]}
+
     ok = [r for r in records if r["status"] == "ok"]
     failed = [r for r in records if r["status"] != "ok"]
     min_sep = np.array([r["min_separation_m"] for r in ok], float)
@@ -146,7 +89,9 @@ def aggregate(records: list[dict], *, seed: int, base_name: str, options: Random
     veh_min = sum(r["vehicles"] * r["duration_s"] / 60.0 for r in ok)
     events = sum(r["emergency_events"] for r in ok)
     ttf = np.array([r["time_to_formation_s"] for r in ok if r["time_to_formation_s"] is not None])
-    solve = np.concatenate([r["solve_ms"] for r in ok]) if ok else np.zeros(0)
+    solve = np.concatenate(
+        [r["solve_ms"] for r in ok if r["solve_ms"] is not None] or [np.zeros(0)]
+    )
     steps = sum(r["steps"] * r["vehicles"] for r in ok)
     misses = sum(r["deadline_misses"] for r in ok)
     n_ok = max(len(ok), 1)
@@ -156,10 +101,10 @@ def aggregate(records: list[dict], *, seed: int, base_name: str, options: Random
         "runs": len(records),
         "runs_ok": len(ok),
         "runs_failed": len(failed),
-        "failed": [{"run": r["run"], "error": r.get("error", "")} for r in failed],
+        "failed": [{**key(r), "error": r.get("error", "")} for r in failed],
         "collisions_total": int(sum(r["collisions"] for r in ok)),
         "runs_with_collision": len(collided),
-        "collided_runs": [{"run": r["run"], "pairs": r["collision_pairs"]} for r in collided],
+        "collided_runs": [{**key(r), "pairs": r["collision_pairs"]} for r in collided],
         "collision_distance_m": ok[0]["collision_distance_m"] if ok else None,
         "min_separation_m": {
             "min": float(min_sep.min()) if min_sep.size else None,
@@ -190,7 +135,7 @@ def aggregate(records: list[dict], *, seed: int, base_name: str, options: Random
     }
 
 
-def plot_campaign(records: list[dict], agg: dict, path: Path) -> Path:
+def plot_campaign(records: list[dict], agg: dict, path: Path, title: str = "") -> Path:
     """Histogram of the per-run minimum separation with the collision distance, and of the
     emergency events per run."""
     import matplotlib
@@ -231,11 +176,165 @@ def plot_campaign(records: list[dict], agg: dict, path: Path) -> Path:
     a2.set_ylabel("runs")
     for a in (a1, a2):
         a.grid(alpha=0.3)
-    fig.suptitle(f"Monte-Carlo campaign of {agg['base_scenario']}, seed {agg['seed']}")
+    tail = f", {title}" if title else ""
+    fig.suptitle(f"Monte-Carlo campaign of {agg['base_scenario']}, seed {agg['seed']}{tail}")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _fly_id(fly: Callable | None) -> str | None:
+    """A stable name of a flight function (module.qualname and partial arguments)."""
+    if fly is None:
+        return None
+    if isinstance(fly, functools.partial):
+        kw = sorted(fly.keywords.items())
+        return f"{_fly_id(fly.func)}({fly.args!r}, {kw!r})"
+    return f"{getattr(fly, '__module__', '?')}.{getattr(fly, '__qualname__', repr(fly))}"
+
+
+def _campaign_records(store: CampaignStore, spec: CampaignSpec) -> list[dict]:
+    """The table's records of this campaign (the first ``spec.runs`` runs of each preset: a
+    table may hold more after a larger campaign in the same directory)."""
+    keep = set(spec.presets)
+    return [r for r in store.records() if r["plant"] in keep and r["run"] < spec.runs]
+
+
+def _campaign_aggregate(records: list[dict], spec: CampaignSpec) -> dict:
+    base_name = spec.base().name
+    agg = aggregate(records, seed=spec.seed, base_name=base_name, options=spec.options)
+    agg["runs_expected"] = spec.runs * len(spec.presets)
+    agg["runs_missing"] = agg["runs_expected"] - agg["runs"]
+    agg["campaign"] = {"name": spec.name, "source": spec.source, "plants": list(spec.plants)}
+    if spec.plants:
+        agg["plants"] = {
+            p: aggregate(
+                [r for r in records if r["plant"] == p],
+                seed=spec.seed,
+                base_name=base_name,
+                options=spec.options,
+            )
+            for p in spec.plants
+        }
+    return agg
+
+
+def _write_outputs(records: list[dict], agg: dict, spec: CampaignSpec, out: Path, plot: bool):
+    (out / "aggregate.json").write_text(json.dumps(agg, indent=2) + "\n")
+    if plot:
+        plot_campaign(records, agg, out / "montecarlo.png")
+        for p, sub in agg.get("plants", {}).items():
+            rs = [r for r in records if r["plant"] == p]
+            plot_campaign(rs, sub, out / f"montecarlo_{p}.png", title=f"plant {p}")
+
+
+def run_spec(
+    spec: CampaignSpec,
+    out: str | Path,
+    *,
+    engine: str = "local",
+    jobs: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    save_runs: bool = False,
+    plot: bool = True,
+    fly: Callable | None = None,
+    on_result: Callable[[dict], None] | None = None,
+) -> dict:
+    """Fly the runs of ``spec`` missing from ``out``'s results table; write and return the
+    aggregate of the campaign (every run of it in the table).
+
+    Parameters
+    ----------
+    spec : CampaignSpec
+    out : path
+        Campaign directory (created). Holding a table of another campaign is an error.
+    engine : "local" or "dask"
+    jobs : int, optional
+        Local processes (default: cpu count; 1 flies in this process), or the workers of the
+        Dask LocalCluster started when ``scheduler`` is None.
+    scheduler : str, optional
+        Address (or scheduler file) of a running Dask cluster (``engine="dask"``).
+    progress : bool
+        Progress on stderr (tqdm bar if installed, else a plain line).
+    save_runs, plot, fly, on_result
+        See :func:`run_campaign` and :func:`tools.campaign_engine.execute`.
+
+    Raises
+    ------
+    CampaignMismatch
+        If ``out`` holds results of a campaign with other parameters.
+    CampaignError
+        Dask not installed or scheduler unreachable.
+    """
+    out = Path(out)
+    if fly is not None and spec.fly_id is None:
+        spec = replace(spec, fly_id=_fly_id(fly))
+    store = CampaignStore.open(out, spec)
+    try:
+        (out / "runs").mkdir(parents=True, exist_ok=True)
+        done = store.done()
+        todo = [(p, k) for p in spec.presets for k in range(spec.runs) if (p, k) not in done]
+        total = spec.runs * len(spec.presets)
+        bar = Progress(total, total - len(todo), f"montecarlo {spec.name}", enabled=progress)
+        for r in _campaign_records(store, spec):  # failures and collisions of earlier attempts
+            bar.failed += r["status"] != "ok"
+            bar.collided += bool(r.get("collisions"))
+
+        def landed(rec: dict) -> None:
+            bar.update(rec)
+            if on_result is not None:
+                on_result(rec)
+
+        t0 = time.perf_counter()
+        try:
+            rep = execute(
+                spec,
+                store,
+                out,
+                todo,
+                engine=engine,
+                jobs=jobs,
+                scheduler=scheduler,
+                save_runs=save_runs,
+                fly=fly,
+                on_result=landed,
+            )
+        finally:
+            bar.close()
+        for p, k, err in rep.lost:
+            log.warning(
+                "run %s%d lost (%s); rerun the command to fly it", f"{p}/" if p else "", k, err
+            )
+        records = _campaign_records(store, spec)
+    finally:
+        store.close()
+    agg = _campaign_aggregate(records, spec)
+    agg["lost"] = [{"plant": p, "run": k, "error": e} for p, k, e in rep.lost]
+    agg["timing"].update(
+        campaign_wall_time_s=time.perf_counter() - t0,
+        engine=rep.engine,
+        jobs=rep.workers,
+        runs_flown=rep.landed,
+    )
+    _write_outputs(records, agg, spec, out, plot)
+    return agg
+
+
+def report(out: str | Path, plot: bool = True) -> dict:
+    """Rebuild ``out/aggregate.json`` (and the plots) from the results table; fly nothing."""
+    out = Path(out)
+    store = CampaignStore.open_existing(out)
+    try:
+        spec = CampaignSpec.from_json(store.spec_json)
+        records = _campaign_records(store, spec)
+    finally:
+        store.close()
+    agg = _campaign_aggregate(records, spec)
+    agg["timing"]["campaign_wall_time_s"] = None
+    _write_outputs(records, agg, spec, out, plot)
+    return agg
 
 
 def run_campaign(
@@ -251,6 +350,8 @@ def run_campaign(
     save_runs: bool = False,
     plot: bool = True,
     fly: Callable | None = None,
+    engine: str = "local",
+    scheduler: str | None = None,
 ) -> dict:
     """Fly ``runs`` randomized scenarios of ``base``; write and return the aggregate.
 
@@ -261,86 +362,48 @@ def run_campaign(
     seed : int
         Campaign seed; run k uses :func:`run_seed_sequence` (seed, k).
     jobs : int or None
-        Worker processes (None: ``os.cpu_count()``); 1 flies in this process.
+        Worker processes (None: ``os.cpu_count()``); 1 flies in this process (local engine).
     out : path
-        Campaign directory (created).
+        Campaign directory (created). Runs already in its results table are not flown again.
     duration_s : float, optional
         Flight time per run (default: the base's). Also spreads the obstacles over the route
         flown in that time unless ``options.route_duration_s`` is set.
     options : RandomizeOptions, optional
         Default: ``RandomizeOptions()``.
     progress : bool
-        tqdm progress bar on stderr.
+        Progress bar on stderr.
     save_runs : bool
         Also write each run's vehicle CSVs and design.json (for ``formation report``).
     plot : bool
         Write montecarlo.png.
     fly : callable(scenario, duration_s=...) -> TeamRun, optional
         The flight (default :func:`companion.team.run_team`); a module-level function when
-        ``jobs > 1`` (it is pickled to the workers). A seam for variants and fault injection.
+        ``jobs > 1`` or on Dask (it is sent to the workers by reference). A seam for variants
+        and fault injection; its name is part of the campaign's identity.
+    engine, scheduler
+        See :func:`run_spec`.
 
     Notes
     -----
-    Workers start by ``forkserver`` (they must not inherit HiGHS or tqdm threads), so a script
-    calling this with ``jobs > 1`` needs the ``if __name__ == "__main__":`` guard.
+    Local workers start by ``forkserver`` (they must not inherit HiGHS or tqdm threads), so a
+    script calling this with ``jobs > 1`` needs the ``if __name__ == "__main__":`` guard.
     """
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
-    opts = options if options is not None else RandomizeOptions()
-    if duration_s is not None and opts.route_duration_s is None:
-        opts = replace(opts, route_duration_s=float(duration_s))
-    out = Path(out)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
-    jobs = max(1, min(jobs or os.cpu_count() or 1, runs))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=runs, desc=f"montecarlo {base.name}", unit="run", file=sys.stderr)
-    records: list[dict] = []
-    n_coll = n_fail = 0
-
-    def done(rec: dict) -> None:
-        nonlocal n_coll, n_fail
-        records.append(rec)
-        n_fail += rec["status"] != "ok"
-        n_coll += bool(rec.get("collisions"))
-        if bar is not None:
-            bar.set_postfix(collided=n_coll, failed=n_fail, refresh=False)
-            bar.update(1)
-
-    t0 = time.perf_counter()
-    args = [
-        (base, seed, k, opts, duration_s, str(out / "runs" / str(k)), save_runs, fly)
-        for k in range(runs)
-    ]
-    if jobs == 1:
-        for a in args:
-            done(_run_one(*a))
-    else:
-        # forkserver: workers do not inherit this process's threads (tqdm, HiGHS)
-        ctx = multiprocessing.get_context("forkserver")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futs = {pool.submit(_run_one, *a): a[2] for a in args}
-            for f in as_completed(futs):
-                k = futs[f]
-                try:
-                    done(f.result())
-                except (BrokenProcessPool, Exception) as e:  # noqa: BLE001 - a worker died
-                    err = f"{type(e).__name__}: {e}"
-                    d = out / "runs" / str(k)
-                    d.mkdir(parents=True, exist_ok=True)
-                    (d / "traceback.txt").write_text(err + "\n")
-                    done({"run": k, "status": "failed", "error": err})
-    if bar is not None:
-        bar.close()
-    agg = aggregate(records, seed=seed, base_name=base.name, options=opts)
-    agg["timing"]["campaign_wall_time_s"] = time.perf_counter() - t0
-    agg["timing"]["jobs"] = jobs
-    (out / "aggregate.json").write_text(json.dumps(agg, indent=2) + "\n")
-    if plot:
-        plot_campaign(records, agg, out / "montecarlo.png")
-    return agg
+    spec = CampaignSpec.from_scenario(
+        base, runs, seed, options=options, duration_s=duration_s, fly_id=_fly_id(fly)
+    )
+    return run_spec(
+        spec,
+        out,
+        engine=engine,
+        jobs=jobs,
+        scheduler=scheduler,
+        progress=progress,
+        save_runs=save_runs,
+        plot=plot,
+        fly=fly,
+    )
 
 
 def _print(agg: dict, out: Path) -> None:
@@ -351,8 +414,9 @@ def _print(agg: dict, out: Path) -> None:
     def f(v, spec=".2f"):
         return "n/a" if v is None else f"{v:{spec}}"
 
+    miss = f", {agg['runs_missing']} missing" if agg.get("runs_missing") else ""
     print(
-        f"runs           {agg['runs']} ({agg['runs_ok']} ok, {agg['runs_failed']} failed), "
+        f"runs           {agg['runs']} ({agg['runs_ok']} ok, {agg['runs_failed']} failed{miss}), "
         f"seed {agg['seed']}"
     )
     print(
@@ -370,7 +434,20 @@ def _print(agg: dict, out: Path) -> None:
         f"solve time     p50 {f(st['p50'])} ms, p95 {f(st['p95'])} ms, max {f(st['max'])} ms; "
         f"deadline miss rate {f(agg['deadline_miss_rate'], '.4f')}"
     )
-    print(f"wall time      {agg['timing']['campaign_wall_time_s']:.1f} s")
+    for p, sub in agg.get("plants", {}).items():
+        sm = sub["min_separation_m"]
+        print(
+            f"plant {p:<16} {sub['runs_ok']} ok, {sub['runs_failed']} failed, "
+            f"{sub['runs_with_collision']} with collision, min separation {f(sm['min'])} m, "
+            f"{f(sub['emergency']['events_per_vehicle_minute'])} emergencies per vehicle-minute"
+        )
+    wall = agg["timing"].get("campaign_wall_time_s")
+    if wall is not None:
+        t = agg["timing"]
+        print(
+            f"wall time      {wall:.1f} s ({t['runs_flown']} runs flown now, {t['engine']}, "
+            f"{t['jobs']} workers)"
+        )
     print(f"wrote          {out}/aggregate.json, montecarlo.png, runs/<k>/summary.json")
 
 
@@ -379,51 +456,105 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "config",
         nargs="?",
-        default=str(DEFAULT_CONFIG),
-        help="base scenario TOML (default: the embedded paper scenario)",
+        default=None,
+        help="base scenario TOML (default: the campaign file's base, else the embedded paper "
+        "scenario)",
     )
-    ap.add_argument("--runs", type=int, default=20, help="number of runs (default: 20)")
-    ap.add_argument("--seed", type=int, default=0, help="campaign seed (default: 0)")
-    ap.add_argument("--out", default="out/montecarlo", help="campaign directory")
+    ap.add_argument("--campaign", default=None, help="campaign TOML (see tools/campaign_spec.py)")
+    ap.add_argument("--report", metavar="DIR", default=None, help="rebuild DIR's aggregate")
+    ap.add_argument("--runs", type=int, default=None, help="runs per plant (default: 20)")
+    ap.add_argument("--seed", type=int, default=None, help="campaign seed (default: 0)")
+    ap.add_argument("--out", default=None, help="campaign directory (default: out/montecarlo)")
     ap.add_argument("--jobs", type=int, default=None, help="processes (default: cpu count)")
     ap.add_argument("--duration", type=float, default=None, help="seconds to fly per run")
+    ap.add_argument("--engine", choices=ENGINES, default="local", help="local pool or Dask")
+    ap.add_argument(
+        "--scheduler", default=None, help="Dask scheduler address or file (default: a local one)"
+    )
     ap.add_argument("--save-runs", action="store_true", help="write per-run CSVs for reports")
+    ap.add_argument("--no-plot", action="store_true", help="no montecarlo.png")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if args.runs < 1:
-        print("formation montecarlo: --runs: expected >= 1", file=sys.stderr)
+
+    def bad(msg: str) -> int:
+        print(f"formation montecarlo: {msg}", file=sys.stderr)
         return 2
+
+    if args.report is not None:
+        try:
+            agg = report(args.report, plot=not args.no_plot)
+        except CampaignError as e:
+            return bad(str(e))
+        out = Path(args.report)
+        _print(agg, out)
+        return _exit_status(agg, out)
+    if args.runs is not None and args.runs < 1:
+        return bad("--runs: expected >= 1")
+    if args.seed is not None and args.seed < 0:
+        return bad("--seed: expected >= 0")
     if args.duration is not None and not args.duration > 0:
-        print("formation montecarlo: --duration: expected > 0", file=sys.stderr)
-        return 2
+        return bad("--duration: expected > 0")
+    if args.jobs is not None and args.jobs < 1:
+        return bad("--jobs: expected >= 1")
+    if args.scheduler and args.engine != "dask":
+        return bad("--scheduler: needs --engine dask")
     try:
-        base = load_scenario(args.config)
+        if args.campaign is not None:
+            spec = load_campaign(
+                args.campaign,
+                base=args.config,
+                runs=args.runs,
+                seed=args.seed,
+                duration_s=args.duration,
+            )
+        else:
+            base = load_scenario(args.config or DEFAULT_CONFIG)
+            spec = CampaignSpec.from_scenario(
+                base,
+                args.runs if args.runs is not None else 20,
+                args.seed if args.seed is not None else 0,
+                duration_s=args.duration,
+            )
     except ConfigError as e:
-        print(f"formation montecarlo: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    agg = run_campaign(
-        base,
-        args.runs,
-        args.seed,
-        args.jobs,
-        out,
-        duration_s=args.duration,
-        progress=not args.quiet,
-        save_runs=args.save_runs,
-    )
-    _print(agg, out)
-    if agg["runs_with_collision"]:
-        print(
-            f"formation montecarlo: COLLISION in runs {[c['run'] for c in agg['collided_runs']]}",
-            file=sys.stderr,
+        return bad(str(e))
+    default_out = f"out/campaigns/{spec.name}" if args.campaign else "out/montecarlo"
+    out = Path(args.out or default_out)
+    try:
+        agg = run_spec(
+            spec,
+            out,
+            engine=args.engine,
+            jobs=args.jobs,
+            scheduler=args.scheduler,
+            progress=not args.quiet,
+            save_runs=args.save_runs,
+            plot=not args.no_plot,
         )
+    except CampaignError as e:
+        return bad(str(e))
+    _print(agg, out)
+    return _exit_status(agg, out)
+
+
+def _exit_status(agg: dict, out: Path) -> int:
+    if agg["runs_with_collision"]:
+        where = [
+            f"{c['plant']}/{c['run']}" if "plant" in c else c["run"] for c in agg["collided_runs"]
+        ]
+        print(f"formation montecarlo: COLLISION in runs {where}", file=sys.stderr)
         return EXIT_COLLISION
     if agg["runs_failed"]:
         print(
             f"formation montecarlo: {agg['runs_failed']} runs failed "
             f"(see {out}/runs/<k>/traceback.txt)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+    if agg["runs_missing"]:
+        print(
+            f"formation montecarlo: {agg['runs_missing']} runs missing (lost with a worker); "
+            "rerun the same command to fly them",
             file=sys.stderr,
         )
         return EXIT_FAILED
