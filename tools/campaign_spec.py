@@ -306,7 +306,8 @@ class CampaignSpec:
         another identity is another campaign."""
         return {
             "format": SPEC_FORMAT,
-            "base": self.base_raw,
+            # an empty array of tables is the same as none (as scenario_toml writes it)
+            "base": {k: v for k, v in self.base_raw.items() if v != []},
             "randomize": asdict(self.options),
             "seed": self.seed,
             "duration_s": self.duration_s,

@@ -97,6 +97,7 @@ class CampaignStore:
                         db.execute("SELECT value FROM meta WHERE key = 'identity'").fetchone()[0]
                     )
                     new = json.loads(json.dumps(spec.identity(), default=str))
+                    old = {k: old.get(k) for k in new}  # not the name, source or run count
                     what = ", ".join(_diff_keys(old, new)) or "the parameters"
                     raise CampaignMismatch(
                         f"{out}: holds results of another campaign (different {what}); "
