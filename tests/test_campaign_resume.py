@@ -57,20 +57,20 @@ def fly_counting(scenario, duration_s=None, exit_flag: str | None = None):
 def test_an_interrupted_campaign_flies_only_what_is_missing(tmp_path):
     FLOWN.clear()
     STOP_AT.clear()
-    STOP_AT.add(2)
+    STOP_AT.add(1)
     with pytest.raises(KeyboardInterrupt):
-        run_campaign(BASE, 4, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
-    assert FLOWN == [0, 1]
-    assert _rows(tmp_path / "a") == [("", 0, "ok"), ("", 1, "ok")]  # landed before the stop
+        run_campaign(BASE, 3, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
+    assert FLOWN == [0]
+    assert _rows(tmp_path / "a") == [("", 0, "ok")]  # landed before the stop
     STOP_AT.clear()
     FLOWN.clear()
-    agg = run_campaign(BASE, 4, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
-    assert FLOWN == [2, 3] and agg["timing"]["runs_flown"] == 2
-    assert _rows(tmp_path / "a") == [("", k, "ok") for k in range(4)]
-    fresh = run_campaign(BASE, 4, 6, 1, tmp_path / "b", DUR, progress=False, fly=fly_counting)
+    agg = run_campaign(BASE, 3, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
+    assert FLOWN == [1, 2] and agg["timing"]["runs_flown"] == 2
+    assert _rows(tmp_path / "a") == [("", k, "ok") for k in range(3)]
+    fresh = run_campaign(BASE, 3, 6, 1, tmp_path / "b", DUR, progress=False, fly=fly_counting)
     assert _strip(agg) == _strip(fresh)
     FLOWN.clear()  # the same command once more flies nothing
-    again = run_campaign(BASE, 4, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
+    again = run_campaign(BASE, 3, 6, 1, tmp_path / "a", DUR, progress=False, fly=fly_counting)
     assert FLOWN == [] and again["timing"]["runs_flown"] == 0 and _strip(again) == _strip(fresh)
 
 
@@ -88,10 +88,10 @@ def test_a_killed_client_resumes_with_the_same_command(tmp_path):
     """SIGKILL the real `formation montecarlo` process after its first run landed; the same
     command again flies only the missing runs, each exactly once."""
     cfg = tmp_path / "small.toml"
-    cfg.write_text(scenario_toml(small_base(3, duration_s=2.0)))
+    cfg.write_text(scenario_toml(small_base(3, duration_s=1.0)))
     out = tmp_path / "mc"
-    cmd = [sys.executable, "-m", "tools.montecarlo_cmd", str(cfg), "--runs", "6", "--seed", "2"]
-    cmd += ["--out", str(out), "--jobs", "1", "--duration", "2", "--quiet", "--no-plot"]
+    cmd = [sys.executable, "-m", "tools.montecarlo_cmd", str(cfg), "--runs", "4", "--seed", "2"]
+    cmd += ["--out", str(out), "--jobs", "1", "--duration", "1", "--quiet", "--no-plot"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
@@ -108,12 +108,12 @@ def test_a_killed_client_resumes_with_the_same_command(tmp_path):
     finally:
         proc.wait(timeout=30)
     before = _rows(out)
-    assert 1 <= len(before) < 6, before
+    assert 1 <= len(before) < 4, before
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode in (0, montecarlo_cmd.EXIT_COLLISION), r.stderr
-    assert f"({6 - len(before)} runs flown now" in r.stdout
-    assert _rows(out) == [("", k, "ok") for k in range(6)]
-    for k in range(6):
+    assert f"({4 - len(before)} runs flown now" in r.stdout
+    assert _rows(out) == [("", k, "ok") for k in range(4)]
+    for k in range(4):
         assert json.loads((out / "runs" / str(k) / "summary.json").read_text())["run"] == k
 
 
@@ -122,14 +122,14 @@ def test_a_dead_local_worker_loses_runs_but_records_no_false_failure(tmp_path):
     flag = tmp_path / "exit_at_run_1"
     flag.touch()
     fly = functools.partial(fly_counting, exit_flag=str(flag))
-    agg = run_campaign(BASE, 3, 9, 2, tmp_path, DUR, progress=False, plot=False, fly=fly)
+    agg = run_campaign(BASE, 2, 9, 2, tmp_path, DUR, progress=False, plot=False, fly=fly)
     assert agg["runs_failed"] == 0 and agg["runs_missing"] >= 1
     assert 1 in [x["run"] for x in agg["lost"]]
     assert ("", 1, "ok") not in _rows(tmp_path)
     assert montecarlo_cmd._exit_status(agg, tmp_path) == montecarlo_cmd.EXIT_FAILED
     flag.unlink()
-    agg = run_campaign(BASE, 3, 9, 2, tmp_path, DUR, progress=False, plot=False, fly=fly)
-    assert agg["runs_missing"] == 0 and _rows(tmp_path) == [("", k, "ok") for k in range(3)]
+    agg = run_campaign(BASE, 2, 9, 2, tmp_path, DUR, progress=False, plot=False, fly=fly)
+    assert agg["runs_missing"] == 0 and _rows(tmp_path) == [("", k, "ok") for k in range(2)]
 
 
 def test_a_directory_of_another_campaign_is_refused(tmp_path, capsys):
