@@ -476,6 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # distributed logs every connection at INFO; the LocalCluster's scheduler runs in here
+    logging.getLogger("distributed").setLevel(logging.WARNING)
 
     def bad(msg: str) -> int:
         print(f"formation montecarlo: {msg}", file=sys.stderr)
