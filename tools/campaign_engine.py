@@ -336,6 +336,8 @@ def _execute_dask(spec, store, out, todo, jobs, scheduler, save_runs, fly, on_re
         rep = EngineReport("dask", workers)
         if not todo:
             return rep
+        if not workers:
+            log.warning("the Dask scheduler has no workers yet: the runs wait for some to join")
         threads = sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()) or 1
         spec_f = client.scatter(spec, broadcast=True)
         fp = spec.fingerprint()[:12]
