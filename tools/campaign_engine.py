@@ -257,6 +257,10 @@ def execute(
     """
     todo = list(todo)
     t0 = time.perf_counter()
+    if engine not in ENGINES:
+        raise CampaignError(f"engine: expected one of {ENGINES}, got {engine!r}")
+    if not todo:  # nothing missing: no pool or cluster to start
+        return EngineReport(engine, 0)
     if engine == "local":
         rep = _execute_local(spec, store, out, todo, jobs, save_runs, fly, on_result)
     elif engine == "dask":
