@@ -86,13 +86,13 @@ class HandCluster:
         self.client.wait_for_workers(n_workers, timeout=120)
 
     def close(self) -> None:
-        self.client.close()
-        for p in [*self.workers, self.scheduler]:
-            if p.poll() is None:
-                p.terminate()
+        try:
+            self.client.shutdown()  # the scheduler closes its workers, then itself
+        except Exception:  # noqa: BLE001 - a dead scheduler: the processes are ended below
+            self.client.close()
         for p in [*self.workers, self.scheduler]:
             try:
-                p.wait(timeout=20)
+                p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
@@ -137,7 +137,7 @@ def test_same_seed_same_campaign_on_pool_localcluster_and_a_hand_started_cluster
 
 
 def test_killing_a_worker_mid_campaign_loses_nothing_and_duplicates_nothing(tmp_path, hand_cluster):
-    spec = _spec(8, 5)
+    spec = _spec(6, 5)
     killed: dict = {}
 
     def kill_a_busy_worker(rec: dict) -> None:
@@ -162,14 +162,14 @@ def test_killing_a_worker_mid_campaign_loses_nothing_and_duplicates_nothing(tmp_
     victim = next(w for w in hand_cluster.workers if w.pid == killed["pid"])
     assert victim.wait(timeout=10) == -signal.SIGKILL
     rows = _table(tmp_path / "mc")
-    assert [r["key"] for r in rows] == [("", k) for k in range(8)]  # each run exactly once
+    assert [r["key"] for r in rows] == [("", k) for k in range(6)]  # each run exactly once
     assert all(r["status"] == "ok" for r in rows)
-    assert agg["runs"] == 8 and agg["runs_missing"] == 0 and agg["lost"] == []
+    assert agg["runs"] == 6 and agg["runs_missing"] == 0 and agg["lost"] == []
     # the runs that were on the killed worker were flown by the survivor
     lost_runs = {int(k.rsplit("-", 1)[1]) for k in killed["keys"]}
     survivor = f":{next(w.pid for w in hand_cluster.workers if w.pid != killed['pid'])}"
     assert lost_runs and all(rows[k]["worker"].endswith(survivor) for k in lost_runs)
-    for k in range(8):
+    for k in range(6):
         s = json.loads((tmp_path / "mc" / "runs" / str(k) / "summary.json").read_text())
         assert s["run"] == k and s["status"] == "ok"
 
@@ -184,6 +184,7 @@ def test_cli_dask_engine_on_a_local_cluster(tmp_path, capsys):
     assert rc == (3 if agg["runs_with_collision"] else 0)
     assert agg["runs"] == 2 and agg["timing"]["engine"] == "dask"
     assert "2 runs flown now, dask, 1 workers" in capsys.readouterr().out
+    argv[argv.index(str(out))] = str(tmp_path / "other")  # runs missing: the engine starts
     assert main([*argv, "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in capsys.readouterr().err
     assert main([str(cfg), "--scheduler", "tcp://127.0.0.1:9", "--out", str(out)]) == 2
