@@ -311,6 +311,8 @@ def _dask_client(jobs: int | None, scheduler: str | None):
             f"--engine dask needs dask.distributed: pip install 'formation[campaign]' ({e})"
         ) from None
     if scheduler:
+        if scheduler.endswith(".json") and not os.path.isfile(scheduler):
+            raise CampaignError(f"--scheduler: no scheduler file {scheduler}")
         try:
             if scheduler.endswith(".json") or os.path.isfile(scheduler):
                 return Client(scheduler_file=scheduler, timeout="20s"), None
@@ -343,7 +345,14 @@ def _execute_dask(spec, store, out, todo, jobs, scheduler, save_runs, fly, on_re
         if not workers:
             log.warning("the Dask scheduler has no workers yet: the runs wait for some to join")
         threads = sum(w.get("nthreads", 1) for w in info.get("workers", {}).values()) or 1
-        spec_f = client.scatter(spec, broadcast=True)
+        try:
+            spec_f = client.scatter(spec, broadcast=True)
+        except Exception as e:  # noqa: BLE001 - a worker could not unpickle it: no formation
+            raise CampaignError(
+                f"the Dask workers cannot load the campaign spec ({type(e).__name__}: {e}); "
+                "they must import the same formation as this client (install it on every "
+                "worker, or start them with PYTHONPATH set to this checkout)"
+            ) from None
         fp = spec.fingerprint()[:12]
         pending = iter(todo)
         where: dict[str, tuple[str, int]] = {}

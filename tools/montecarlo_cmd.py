@@ -554,8 +554,10 @@ def _exit_status(agg: dict, out: Path) -> int:
         )
         return EXIT_FAILED
     if agg["runs_missing"]:
+        lost = agg.get("lost") or []
+        why = f" ({lost[0]['error']})" if lost else ""
         print(
-            f"formation montecarlo: {agg['runs_missing']} runs missing (lost with a worker); "
+            f"formation montecarlo: {agg['runs_missing']} runs missing{why}; "
             "rerun the same command to fly them",
             file=sys.stderr,
         )
