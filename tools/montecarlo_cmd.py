@@ -452,7 +452,11 @@ def _print(agg: dict, out: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="formation montecarlo", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="formation montecarlo",
+        description="Randomized Monte-Carlo campaigns, resumable, on a local process pool or "
+        "on Dask; described by flags or by a campaign file (configs/campaigns/).",
+    )
     ap.add_argument(
         "config",
         nargs="?",
@@ -462,11 +466,29 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--campaign", default=None, help="campaign TOML (see tools/campaign_spec.py)")
     ap.add_argument("--report", metavar="DIR", default=None, help="rebuild DIR's aggregate")
-    ap.add_argument("--runs", type=int, default=None, help="runs per plant (default: 20)")
-    ap.add_argument("--seed", type=int, default=None, help="campaign seed (default: 0)")
-    ap.add_argument("--out", default=None, help="campaign directory (default: out/montecarlo)")
-    ap.add_argument("--jobs", type=int, default=None, help="processes (default: cpu count)")
-    ap.add_argument("--duration", type=float, default=None, help="seconds to fly per run")
+    ap.add_argument(
+        "--runs", type=int, default=None, help="runs per plant (default: the file's, else 20)"
+    )
+    ap.add_argument(
+        "--seed", type=int, default=None, help="campaign seed (default: the file's, else 0)"
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="campaign directory (default: out/montecarlo, with --campaign out/campaigns/NAME)",
+    )
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="local processes, or LocalCluster workers (default: cpu count)",
+    )
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="seconds to fly per run (default: the file's, else the base's)",
+    )
     ap.add_argument("--engine", choices=ENGINES, default="local", help="local pool or Dask")
     ap.add_argument(
         "--scheduler", default=None, help="Dask scheduler address or file (default: a local one)"
