@@ -189,3 +189,26 @@ def test_cli_dask_engine_on_a_local_cluster(tmp_path, capsys):
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in capsys.readouterr().err
     assert main([str(cfg), "--scheduler", "tcp://127.0.0.1:9", "--out", str(out)]) == 2
     assert "--scheduler: needs --engine dask" in capsys.readouterr().err
+
+
+def test_the_local_cluster_listens_on_loopback_only():
+    import psutil
+
+    from tools.campaign_engine import _dask_client
+
+    client, cluster = _dask_client(1, None)
+    try:
+        me = psutil.Process()
+        procs = [me, *me.children(recursive=True)]
+        listening = [
+            c.laddr
+            for p in procs
+            for c in p.net_connections(kind="inet")
+            if c.status == psutil.CONN_LISTEN
+        ]
+    finally:
+        client.close()
+        cluster.close()
+    assert len(listening) >= 3  # scheduler, its HTTP server, the worker
+    assert {a.ip for a in listening} == {"127.0.0.1"}, listening
+    assert 8787 not in {a.port for a in listening}  # no fixed (dashboard) port

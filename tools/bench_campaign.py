@@ -67,6 +67,7 @@ def bench_campaign(runs: int = 8, duration_s: float = 5.0, workers=(1, 2, 4)) ->
                 threads_per_worker=1,
                 host="127.0.0.1",
                 dashboard_address=None,
+                scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
                 silence_logs=40,
             )
             client = Client(cluster)

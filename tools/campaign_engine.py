@@ -327,6 +327,8 @@ def _dask_client(jobs: int | None, scheduler: str | None):
         processes=True,
         host="127.0.0.1",
         dashboard_address=None,
+        # its HTTP server (health, metrics) would take :8787 if free: a random loopback port
+        scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
         silence_logs=logging.ERROR,
     )
     return Client(cluster), cluster
