@@ -195,6 +195,12 @@ def test_plant_sweep_multiplies_runs_keyed_by_preset(tmp_path):
     assert len(spec.plants) >= 2
     s = with_plant(spec.scenario("", 0), spec.plants[1])
     assert s.raw["plant"] == {"preset": spec.plants[1]}
+    # the preset's identified lag, not the randomized one; the randomized gust stays
+    presets = config.plant_presets()
+    for p in spec.plants:
+        sp = spec.scenario(p, 0)
+        assert sp.plant.tau_s == pytest.approx(presets[p]["tau_s"]), p
+        assert sp.raw["sim"]["wind_gust"] == spec.scenario("", 0).raw["sim"]["wind_gust"]
     small = CampaignSpec.from_scenario(
         small_base(3, duration_s=1.0), 2, 1, duration_s=1.0, plants=("ideal", spec.plants[1])
     )

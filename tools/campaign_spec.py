@@ -26,7 +26,8 @@ scenario errors do (:class:`companion.config.ConfigError`).
 
 Run ``k`` for plant preset ``P`` is the base randomized with run ``k``'s seed
 (:func:`randomized_scenario`) with ``[plant] preset = P`` set in its TOML document before it
-is validated: the presets fly the very same geometry and disturbances (paired comparison).
+is validated: the presets fly the very same geometry, gusts, noise, peer delay and loss
+(paired comparison), each with its own identified inner-loop lag (:func:`with_plant`).
 """
 
 from __future__ import annotations
@@ -218,10 +219,16 @@ def randomized_scenario(
 
 def with_plant(scenario: Scenario, preset: str) -> Scenario:
     """``scenario`` with ``[plant] preset = <preset>`` in its TOML document, validated again by
-    ``parse_scenario`` (so an unknown preset is the scenario loader's ConfigError)."""
+    ``parse_scenario`` (so an unknown preset is the scenario loader's ConfigError).
+
+    The preset brings its own identified inner-loop lag: the randomized ``[model]
+    inner_loop_tau_s`` is dropped, since the loader lets that older key override the preset's
+    lag. Gusts and sensor noise (environment, zero in the presets) stay as randomized."""
     base_name, _, k = scenario.name.rpartition("_mc")
     name = f"{base_name}_{preset}_mc{k}" if base_name else f"{scenario.name}_{preset}"
     raw = {**copy.deepcopy(scenario.raw), "plant": {"preset": preset}, "name": name}
+    if isinstance(raw.get("model"), dict):
+        raw["model"].pop("inner_loop_tau_s", None)
     return replace(parse_scenario(raw, scenario.source), name=name)
 
 
