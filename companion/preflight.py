@@ -98,22 +98,32 @@ def slot_separation_violations(
 
 def preflight(scenario: Scenario, design: SetsDesign) -> None:
     """Raise :class:`UnsafeScenarioError` if ``scenario`` cannot start safely (module doc)."""
+    from companion.robust_design import design_robust_cached
+
     s = scenario
     n = s.model.dimensions
     problems = []
     half = 0.5 * s.protection.collision_distance_m
+    robust = design_robust_cached(s, design)
     for v in s.vehicles:
         p = v.position_m[:n]
         for ob in s.obstacles:
             if np.all(p > ob.min_m[:n] - half) and np.all(p < ob.max_m[:n] + half):
                 problems.append(f"vehicle {v.id} starts inside obstacle {ob.name!r}")
-        ratio = float(np.max(design.xi_v.H @ v.velocity_m_s[:n] / design.xi_v.h))
+        if robust.active:  # the robust (16c) rows, the vehicle starting at rest in its loop
+            rest = np.zeros(robust.xi_H.shape[1])
+            rest[:n] = v.velocity_m_s[:n]
+            ratio = float(np.max(robust.xi_H @ rest / robust.xi_h))
+            bound = robust.v_max_true_m_s
+        else:
+            ratio = float(np.max(design.xi_v.H @ v.velocity_m_s[:n] / design.xi_v.h))
+            bound = float(design.xi_v.box_bound_m_s[0])
         if ratio > 1.0 + 1e-9:
             problems.append(
                 f"vehicle {v.id} starts at {np.linalg.norm(v.velocity_m_s[:n]):.2f} m/s, outside "
-                f"Xi_v (speed bound {design.xi_v.box_bound_m_s[0]:.2f} m/s per axis)"
+                f"Xi_v (speed bound {bound:.2f} m/s per axis)"
             )
-    sep = 2.0 * design.zone.half_width_m
+    sep = 2.0 * (robust.zone_half_width_m if robust.active else design.zone.half_width_m)
     ids = [v.id for v in s.vehicles]
     for a, b, d in slot_separation_violations(s, sep - 1e-9):
         problems.append(
