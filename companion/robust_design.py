@@ -170,7 +170,13 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
     n = s.model.dimensions
     lim = s.limits
     ax = axis_model(s.model.period_s, inner)
-    filt = design_filter(ax, dist.position_std_m, dist.velocity_std_m_s, dist.gust_std_m_s2)
+    filt = design_filter(
+        ax,
+        dist.position_std_m,
+        dist.velocity_std_m_s,
+        dist.gust_std_m_s2,
+        dist.model_error_m_s2 / kappa,  # the bound as kappa sigma of process noise
+    )
     gain = None if filt.passthrough else filt.L
     model = full_model(ax, n)
     K_ax = lqr_gain(LinearModel(ax.A, ax.B[:, None], ax.period_s, 1), s.emergency).ravel()

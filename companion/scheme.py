@@ -331,12 +331,20 @@ class VehicleScheme:
         r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
         return self.design.controller.u(x, r_e)
 
-    def _in_tube(self, e: np.ndarray) -> bool:
-        """``e = x_hat - z`` (nx,) inside the tube (every state within its bound)."""
+    def _into_tube(self, z: np.ndarray, xh: np.ndarray) -> np.ndarray:
+        """The nominal state to plan from: ``z`` while the estimate is in its tube, else the
+        nearest point of the tube around the estimate (a disturbance beyond its bound; counted
+        in ``tube_resets``). The tube bounds the true state; the estimate adds its own error
+        (kappa sigma, larger while the filter is still converging after its start)."""
         tb = self.robust.tube
-        bound = np.concatenate([[tb.e_pos_m, tb.e_vel_m_s], tb.e_extra])
-        E = np.abs(e.reshape(-1, self.n_axes))
-        return bool(np.all(E <= bound[:, None] + 1e-6))
+        est = self.robust.kappa * np.maximum(self.estimator.sigma, self.robust.filt.error_sigma)
+        bound = np.concatenate([[tb.e_pos_m, tb.e_vel_m_s], tb.e_extra]) + est + 1e-6
+        B = np.repeat(bound, self.n_axes)  # LinearModel layout: each state for every axis
+        d = z - xh
+        if np.all(np.abs(d) <= B):
+            return z
+        self.tube_resets += 1
+        return xh + np.clip(d, -B, B)
 
     def _ancillary(self, e: np.ndarray) -> np.ndarray:
         """Tube feedback ``K_t (x_hat - z)`` per axis, (n_axes,)."""
@@ -560,10 +568,7 @@ class VehicleScheme:
         z = self._z
         x_plan = xh
         if self.mode is Mode.NOMINAL and z is not None:
-            if self._in_tube(xh - z):
-                x_plan = z
-            else:
-                self.tube_resets += 1  # a disturbance beyond its bound: start again from x_hat
+            x_plan = self._into_tube(z, xh)
         inp, nbrs, stale = self.local_input(
             t_s,
             x_plan,
