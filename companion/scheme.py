@@ -331,6 +331,15 @@ class VehicleScheme:
         r_e = self.design.model.state(self.r_e_pos_m, np.zeros(self.n_axes))
         return self.design.controller.u(x, r_e)
 
+    def broadcast_state(self, x: np.ndarray) -> np.ndarray:
+        """What to tell the peers now (2 n_axes,): in robust mode while nominal, the nominal
+        state this vehicle plans from (what its neighbours should predict it with); else
+        ``x``, the measured or predicted state."""
+        n = self.n_axes
+        if self.estimator is not None and self.mode is Mode.NOMINAL and self._z is not None:
+            return np.array(self._z[: 2 * n], dtype=float)
+        return np.asarray(x, dtype=float)
+
     def _into_tube(self, z: np.ndarray, xh: np.ndarray) -> np.ndarray:
         """The nominal state to plan from: ``z`` while the estimate is in its tube, else the
         nearest point of the tube around the estimate (a disturbance beyond its bound; counted
