@@ -74,3 +74,19 @@ def test_the_robust_design_is_inactive_for_the_ideal_plant_and_tightens_otherwis
     assert rd.zone_half_width_m > d.zone.half_width_m
     assert rd.obstacle_margin_m > s.limits.emergency_box_m + 0.5 * s.protection.collision_distance_m
     assert rd.v_nominal_m_s < s.limits.v_nominal_m_s
+
+
+def test_a_robust_vehicle_tells_its_peers_the_nominal_state_it_plans_from():
+    s = _cruise(1.0, 1.0, belief_ideal=False, noise=(0.1, 0.05))
+    v = VehicleScheme(s, 0)
+    rng = np.random.default_rng(0)
+    x = np.array([0.0, 0.0, 1.0, 0.0])
+    for k in range(5):
+        meas = x + np.concatenate([rng.normal(0, 0.1, 2), rng.normal(0, 0.05, 2)])
+        told = v.broadcast_state(meas)
+        res = v.step(0.2 * k, meas, [])
+        if k > 0:  # from the second step on: the previous plan's x_1, not the noisy measurement
+            np.testing.assert_allclose(told, prev[:4])
+            assert not np.allclose(told, meas)
+        prev = res.next_state
+        x = x + np.array([0.2 * x[2], 0.2 * x[3], 0.0, 0.0])
