@@ -168,8 +168,8 @@ def launch(
     ready_timeout_s : float
         Wall seconds for every companion to become ready.
     tau_s : float, optional
-        SITL inner-loop lag; default the config's ``inner_loop_tau_s`` (the plant ``formation
-        sim`` flies, 0 = ideal double integrator).
+        SITL inner-loop lag (the legacy plant). Default: the config's ``[plant]`` when it has
+        one (an older file's ``inner_loop_tau_s`` lag), else the flavour's identified stack.
     airborne : bool
         Start the SITL vehicles in the air at their configured state (no arm/take-off).
     on_ready : callable(dict), optional
@@ -387,9 +387,16 @@ def _spawn_sitl(cfg, scenario, out, flavour, speedup, base, tau_s, airborne) -> 
         str(base),
         "--status",
         str(out / "sitl_status.json"),
-        "--tau",
-        str(scenario.model.inner_loop_tau_s if tau_s is None else tau_s),
     ]
+    # the truth the emulator flies: an explicit lag, else the config's [plant] when it names
+    # one (the companions then believe the same plant), else the flavour's identified stack
+    raw_plant = scenario.raw.get("plant") if isinstance(scenario.raw, dict) else None
+    if tau_s is not None:
+        cmd += ["--tau", str(tau_s)]
+    elif scenario.plant.preset == "ideal" and scenario.plant.tau_s > 0:
+        cmd += ["--tau", str(scenario.plant.tau_s)]  # older files: [model] inner_loop_tau_s
+    elif isinstance(raw_plant, dict):
+        cmd += ["--plant", scenario.plant.preset]
     return _spawn(cmd + (["--airborne"] if airborne else []), out / "sitl.log")
 
 
