@@ -45,7 +45,7 @@ from companion.robust import (
     robust_xi,
     validate_robust_xi,
 )
-from companion.sets import SetComputationError, SetsDesign, protection_zone
+from companion.sets import _LP, SetComputationError, SetsDesign, _prune, protection_zone
 
 __all__ = ["RobustDesign", "design_robust", "design_robust_cached", "full_model"]
 
@@ -215,6 +215,9 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         raise SetComputationError("the tube leaves no nominal speed inside the robust Xi")
     Gn = G[:, 1:] / rhs[:, None]  # per-axis rows on (v, extras), normalized to 1
     Gn = Gn[np.linalg.norm(Gn, axis=1) > 1e-14]
+    # rows implied by the others in the (v, further states) section: each would be one LP row
+    # per vehicle and step of P_i(t)
+    Gn = _prune(Gn, _LP())
     H_ax = np.vstack([Gn, -Gn])
     h_ax = np.ones(len(H_ax))
     # largest nominal speed in those rows with the extras in their range (for the zone)
