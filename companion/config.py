@@ -690,21 +690,21 @@ def _parse_plant(
 
 
 # The flight behaviour of each identified stack as the belief model sees it: delay, lag and
-# drag fitted to the preset's response to plan-like acceleration commands, and the largest
-# per-period acceleration residual as the bounded model error (companion/identify.py;
+# drag fitted to the preset's response to plan-like acceleration commands, and the RMS of the
+# per-period acceleration residual as the model error's standard deviation (companion/identify.py;
 # regenerate with `python -m companion.identify`, checked by tests/test_identify.py).
 IDENTIFIED_BELIEFS: dict[str, dict[str, float]] = {
     "arducopter-4.5": {
         "delay_s": 0.0976,
         "tau_s": 0.0662,
         "drag_per_s": 0.0099,
-        "model_error_m_s2": 0.1829,
+        "model_error_m_s2": 0.0591,
     },
     "px4-sih-accel": {
         "delay_s": 0.1110,
         "tau_s": 0.0492,
         "drag_per_s": 0.5606,
-        "model_error_m_s2": 0.0958,
+        "model_error_m_s2": 0.0581,
     },
 }
 IDENTIFIED_BELIEFS["px4-sih-velff"] = dict(IDENTIFIED_BELIEFS["px4-sih-accel"])

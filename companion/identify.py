@@ -12,8 +12,10 @@ becomes a bounded model error in the tube (:mod:`companion.robust`).
 every fifth 4-s window full reversals between the acceleration limits, the worst a plan does), fits
 ``(delay_s, tau_s, drag_per_s)`` of :func:`companion.robust.axis_model` by least squares on the
 velocity response (the belief simulated from the plant's measured positions and velocities
-every period, its further states carried over), and reports the largest per-period
-acceleration residual as ``model_error_m_s2``. Deterministic for a seed.
+every period, its further states carried over), and reports the per-period acceleration
+residual: its RMS is the belief's ``model_error_m_s2`` (a standard deviation, see
+:class:`companion.robust.Disturbances`), its largest value ``model_error_m_s2`` of the fit.
+Deterministic for a seed.
 """
 
 from __future__ import annotations
@@ -133,8 +135,8 @@ def main() -> int:  # pragma: no cover - regenerates companion.config.IDENTIFIED
         f = identify_belief(params, 0.2, 0.6096)
         print(
             f"{name}: delay_s {f.inner.delay_s:.4f}, tau_s {f.inner.tau_s:.4f}, drag_per_s "
-            f"{f.inner.drag_per_s:.4f}, model_error_m_s2 {f.model_error_m_s2:.4f} "
-            f"(rms {f.rms_m_s2:.4f}, {f.periods} periods)"
+            f"{f.inner.drag_per_s:.4f}, model_error_m_s2 (rms) {f.rms_m_s2:.4f} "
+            f"(max {f.model_error_m_s2:.4f}, {f.periods} periods)"
         )
     return 0
 

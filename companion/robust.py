@@ -111,8 +111,9 @@ class Disturbances:
     ``gust_std_m_s2``, ``gust_tau_s``: acceleration disturbance, first-order Gauss-Markov
     with correlation time ``gust_tau_s`` (0: independent from period to period);
     ``position_std_m``, ``velocity_std_m_s``: measurement noise of the autopilot's state;
-    ``model_error_m_s2``: bound of the acceleration the belief model gets wrong (the residual
-    of the plant preset's identification); ``peer_position_m``, ``peer_velocity_m_s``: bound
+    ``model_error_m_s2``: standard deviation of the acceleration the belief model gets wrong
+    (the residual of the plant preset's identification, :mod:`companion.identify`), a white
+    Gaussian term like a gust without correlation; ``peer_position_m``, ``peer_velocity_m_s``: bound
     of a peer's state error as received (link rounding and one period of delay)."""
 
     gust_std_m_s2: float = 0.0
@@ -420,9 +421,13 @@ def stochastic_system(
     As[D : 2 * D, D : 2 * D] = IL @ ax.A
     As[D : 2 * D, 2 * D] = -IL @ ax.G
     As[2 * D, 2 * D] = phi
-    q = np.zeros((2 * D + 1, 3))
+    q = np.zeros((2 * D + 1, 4))
     q[2 * D, 0] = dist.gust_std_m_s2 * math.sqrt(max(0.0, 1.0 - phi**2))
-    q[D : 2 * D, 1:] = Ln
+    q[D : 2 * D, 1:3] = Ln
+    # the model error: white, acting on the true state like a gust (the filter predicts
+    # without it, so its error sees it too)
+    q[:D, 3] = ax.G * dist.model_error_m_s2
+    q[D : 2 * D, 3] = -IL @ ax.G * dist.model_error_m_s2
     Qs = q @ q.T
     sub = slice(D, 2 * D + 1)
     X0 = np.zeros_like(As)
@@ -506,7 +511,7 @@ def design_tube(
     E[ax.P, 0] = 1.0
     E[ax.V, 1] = 1.0
     inputs = np.column_stack([E, ax.G])  # mismatch (2), model error (1): bounded
-    bounds = np.concatenate([mism, [dist.model_error_m_s2]])
+    bounds = np.concatenate([mism, [0.0]])  # the model error is a Gaussian term (below)
     As, Qs, _ = stochastic_system(ax, A_cl, np.outer(ax.B, K), filter_gain, dist)
     Ce = np.hstack([np.eye(D), np.zeros((D, D + 1))])
     Cu = np.concatenate([K, K, [0.0]])[None, :]  # u - v - c z_v = K e + K eps
@@ -639,7 +644,7 @@ def robust_xi(
     Cs = np.zeros((3, 2 * D + 1))
     Cs[:, :D] = Y
     Cs[1, D : 2 * D] = Kf  # the command row sees the estimation error directly
-    Wd = ax.G[:, None] * dist.model_error_m_s2
+    Wd = ax.G[:, None] * 0.0  # no bounded term left: the model error is Gaussian
     cache_det = [np.zeros(3)]
     cache_sto = [kappa * _row_std(X0, Cs)]
     state = {"M": Wd.copy(), "X": X0.copy()}
@@ -683,10 +688,25 @@ class RobustValidation:
     sequences: int
     violations: int
     worst: float
+    checks: int = 0  # (step, constraint) pairs checked
+    check_violations: int = 0  # of those, violated (the chance constraints' frequency)
+    stochastic: bool = False  # Gaussian terms present: rows are chance constraints
+
+    @property
+    def violation_rate(self) -> float:
+        """Violated (step, constraint) checks per check."""
+        return self.check_violations / self.checks if self.checks else 0.0
+
+    def ok_at(self, kappa: float) -> bool:
+        """No violation at all without disturbance; with Gaussian terms, each constraint at each
+        step violated no more often than the two-sided ``kappa``-sigma tail."""
+        if not self.stochastic:
+            return self.violations == 0
+        return self.violation_rate <= math.erfc(kappa / math.sqrt(2.0))
 
     @property
     def ok(self) -> bool:
-        return self.violations == 0
+        return self.ok_at(3.0)
 
 
 def validate_robust_xi(
@@ -703,11 +723,12 @@ def validate_robust_xi(
     seed: int = 0,
 ) -> RobustValidation:
     """Fly the emergency loop with its estimator from ``n_samples`` states of Xi_R (its
-    vertices first, then random points inside) under worst-case (constant and bang-bang) and
-    random model errors within their bound, Gaussian gusts and measurement noise, and count
-    trajectories that leave (3)(8) or Xi_R itself. With Gaussian terms an excursion beyond
-    ``kappa`` sigma is possible, so a few violations in many thousands can be right; with
-    bounded terms only, there must be none."""
+    vertices first, then random points inside), five disturbance sequences each (model error,
+    gust, measurement noise, the filter's error started in its stationary law), and count
+    trajectories that leave (3)(8) (and, without disturbance, Xi_R itself). Every term is
+    Gaussian, so each constraint row is a chance constraint: at each step it may be violated
+    with the two-sided kappa-sigma tail's probability (:meth:`RobustValidation.ok_at`); without
+    any disturbance there must be no violation."""
     from scipy.spatial import HalfspaceIntersection
 
     rng = np.random.default_rng(seed)
@@ -737,39 +758,30 @@ def validate_robust_xi(
     g_drive = dist.gust_std_m_s2 * math.sqrt(max(0.0, 1.0 - phi**2))
     noise = np.array([dist.position_std_m, dist.velocity_std_m_s])
     me = dist.model_error_m_s2
+    stochastic = max(dist.gust_std_m_s2, dist.position_std_m, dist.velocity_std_m_s, me) > 0
     worst = 0.0
     violations = 0
     n_seq = 0
-    for kind in ("plus", "minus", "alternate", "random", "random"):
+    checks = check_bad = 0
+    for _seq in range(5):
         m = len(X0)
         X = X0.copy()
         start = rng.normal(size=(m, D + 1)) @ chol.T
         Xh = X + start[:, :D]
         gust = start[:, D]
         bad = np.zeros(m, dtype=bool)
-        for k in range(steps):
-            if kind == "plus":
-                w = np.full(m, me)
-            elif kind == "minus":
-                w = np.full(m, -me)
-            elif kind == "alternate":
-                w = np.full(m, me if (k // 3) % 2 == 0 else -me)
-            else:
-                w = rng.uniform(-1, 1, m) * me
+        for _k in range(steps):
+            w = rng.normal(size=m) * me
             u = -(Xh @ Kf)
-            ratio = np.max(
-                np.column_stack(
-                    [
-                        np.abs(X[:, ax.V]) / v_er,
-                        np.abs(u) / a_er,
-                        np.abs(X[:, ax.P]) / r_er,
-                        np.max(np.abs(X @ G.T), axis=1),
-                    ]
-                ),
-                axis=1,
-            )
-            worst = max(worst, float(ratio.max()))
-            bad |= ratio > 1.0 + 1e-7
+            rows = [np.abs(X[:, ax.V]) / v_er, np.abs(u) / a_er, np.abs(X[:, ax.P]) / r_er]
+            if not stochastic:  # invariance itself is a worst-case property
+                rows.append(np.max(np.abs(X @ G.T), axis=1))
+            R = np.column_stack(rows)
+            over = R > 1.0 + 1e-7
+            checks += R.size
+            check_bad += int(over.sum())
+            worst = max(worst, float(R.max()))
+            bad |= over.any(axis=1)
             X = X @ A.T + np.outer(u, B) + np.outer(w + gust, Gg)
             gust = phi * gust + rng.normal(size=m) * g_drive
             pred = Xh @ A.T + np.outer(u, B)
@@ -780,4 +792,4 @@ def validate_robust_xi(
                 Xh = pred + (y - pred @ Cm.T) @ np.asarray(filter_gain).T
         violations += int(bad.sum())
         n_seq += m
-    return RobustValidation(len(X0), n_seq, violations, worst)
+    return RobustValidation(len(X0), n_seq, violations, worst, checks, check_bad, stochastic)

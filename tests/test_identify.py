@@ -16,7 +16,7 @@ def test_identified_beliefs_are_reproduced_by_the_fit(name):
     assert fit.inner.delay_s == pytest.approx(ref["delay_s"], abs=0.01)
     assert fit.inner.tau_s == pytest.approx(ref["tau_s"], abs=0.01)
     assert fit.inner.drag_per_s == pytest.approx(ref["drag_per_s"], abs=0.02)
-    assert fit.model_error_m_s2 <= ref["model_error_m_s2"] * 1.05
+    assert fit.rms_m_s2 == pytest.approx(ref["model_error_m_s2"], rel=0.1)
     # the fit explains the flight better than the preset's own step-test figures do
     from companion.identify import _residuals, flight_record
 

@@ -156,7 +156,8 @@ def test_robust_xi_validation_passes_the_set_and_catches_one_too_large():
     ideal = robust_xi(ax, Kpv, dist=Disturbances(), filter_gain=None, extra_bounds=ext, **kw)
     assert 0 < rx.v_max_true_m_s < ideal.v_max_true_m_s
     val = validate_robust_xi(rx, ax, dist=dist, filter_gain=None, n_samples=1000, **kw)
-    assert val.ok and val.states >= 1000
+    assert val.states >= 1000 and val.stochastic
+    assert val.ok  # each constraint at each step within the 3-sigma tail
     too_big = dataclasses.replace(rx, G=rx.G * 0.9)
     bad = validate_robust_xi(too_big, ax, dist=dist, filter_gain=None, n_samples=1000, **kw)
     assert bad.violations > 0
@@ -177,7 +178,7 @@ def test_robust_xi_with_noise_and_gust_holds_in_closed_loop_with_the_filter():
     rx = robust_xi(ax, Kpv, dist=dist, filter_gain=f.L, extra_bounds=np.full(1, 0.8), **kw)
     val = validate_robust_xi(rx, ax, dist=dist, filter_gain=f.L, n_samples=1000, **kw)
     # Gaussian terms at 3 sigma: excursions are possible but rare
-    assert val.violations <= 0.003 * val.sequences
+    assert val.ok
 
 
 def test_robust_xi_refuses_a_disturbance_larger_than_the_limits():
@@ -245,7 +246,7 @@ def test_belief_model_matches_the_plant_step_response_of_the_identified_stacks()
                 # one-period prediction error, as an acceleration
                 worst = max(worst, abs(plant.v[0, 0] - xi[1]) / Ts)
             errs[label] = worst
-        # the belief stays within the model error its tube is sized for; ignoring the inner
-        # loop is worse than that bound
-        assert errs["belief"] <= ident["model_error_m_s2"] + 1e-9, (name, errs)
-        assert errs["di"] > ident["model_error_m_s2"], (name, errs)
+        # the belief's worst one-period error on the steps is a few of its model error's
+        # standard deviations; ignoring the inner loop is far worse
+        assert errs["belief"] <= 5.0 * ident["model_error_m_s2"], (name, errs)
+        assert errs["di"] > 3.0 * errs["belief"], (name, errs)

@@ -81,11 +81,12 @@ def test_a_robust_vehicle_tells_its_peers_the_nominal_state_it_plans_from():
     v = VehicleScheme(s, 0)
     rng = np.random.default_rng(0)
     x = np.array([0.0, 0.0, 1.0, 0.0])
+    prev = None
     for k in range(5):
         meas = x + np.concatenate([rng.normal(0, 0.1, 2), rng.normal(0, 0.05, 2)])
         told = v.broadcast_state(meas)
         res = v.step(0.2 * k, meas, [])
-        if k > 0:  # from the second step on: the previous plan's x_1, not the noisy measurement
+        if prev is not None:  # from the second step on: the previous plan's x_1, not the noisy measurement
             np.testing.assert_allclose(told, prev[:4])
             assert not np.allclose(told, meas)
         prev = res.next_state

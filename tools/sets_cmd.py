@@ -256,16 +256,9 @@ def _robust(scenario, design: SetsDesign, samples: int):
 
 
 def _robust_ok(val, rd) -> bool:
-    """Bounded terms only: no violation at all; with Gaussian terms (kappa sigma) at most the
-    two-sided tail of kappa sigma per trajectory."""
-    from math import erfc, sqrt
-
-    gaussian = (
-        rd.dist.gust_std_m_s2 > 0 or rd.dist.position_std_m > 0 or (rd.dist.velocity_std_m_s > 0)
-    )
-    if not gaussian:
-        return val.violations == 0
-    return val.violations <= max(1, erfc(rd.kappa / sqrt(2)) * val.sequences)
+    """No disturbance: no violation at all; with Gaussian terms (kappa sigma) each constraint
+    at each step is violated at most as often as the two-sided kappa-sigma tail."""
+    return val.ok_at(rd.kappa)
 
 
 def robust_summary(rd, val, err) -> dict:
@@ -277,6 +270,9 @@ def robust_summary(rd, val, err) -> dict:
             "states": val.states,
             "sequences": val.sequences,
             "violations": val.violations,
+            "checks": val.checks,
+            "check_violations": val.check_violations,
+            "violation_rate": val.violation_rate,
             "worst_ratio": val.worst,
             "ok": _robust_ok(val, rd),
         }
@@ -306,7 +302,9 @@ def _human_robust(rd, val, err) -> str:
     if val is not None:
         lines.append(
             f"  validation: {val.states} states x {val.sequences // max(val.states, 1)} "
-            f"disturbance sequences, {val.violations} violations (worst ratio {val.worst:.3f}): "
+            f"disturbance sequences x 200 steps: {val.violations} trajectories touched a limit, "
+            f"{val.violation_rate:.2e} of the step checks (allowed "
+            f"{__import__('math').erfc(rd.kappa / 2**0.5):.2e}), worst ratio {val.worst:.3f}: "
             + ("ok" if _robust_ok(val, rd) else "FAILED")
         )
     return "\n".join(lines)
