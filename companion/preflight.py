@@ -114,7 +114,8 @@ def preflight(scenario: Scenario, design: SetsDesign) -> None:
             rest = np.zeros(robust.xi_H.shape[1])
             rest[:n] = v.velocity_m_s[:n]
             ratio = float(np.max(robust.xi_H @ rest / robust.xi_h))
-            bound = robust.v_max_true_m_s
+            hv = robust.xi_H[:, 0]
+            bound = float(np.min(robust.xi_h[hv > 0] / hv[hv > 0]))  # nominal, at rest, axis 0
         else:
             ratio = float(np.max(design.xi_v.H @ v.velocity_m_s[:n] / design.xi_v.h))
             bound = float(design.xi_v.box_bound_m_s[0])

@@ -86,7 +86,7 @@ def test_a_robust_vehicle_tells_its_peers_the_nominal_state_it_plans_from():
         meas = x + np.concatenate([rng.normal(0, 0.1, 2), rng.normal(0, 0.05, 2)])
         told = v.broadcast_state(meas)
         res = v.step(0.2 * k, meas, [])
-        if prev is not None:  # from the second step on: the previous plan's x_1, not the noisy measurement
+        if prev is not None:  # the previous plan's x_1, not the noisy measurement
             np.testing.assert_allclose(told, prev[:4])
             assert not np.allclose(told, meas)
         prev = res.next_state
