@@ -111,13 +111,46 @@ def bench_robustness(quick: bool = False, rungs: list[str] | None = None) -> dic
     }
 
 
+def nominal_speed_bound(name: str, emergency_box_ft: float | None = None) -> float:
+    """The largest nominal speed at rest that rung ``name``'s robust design allows [m/s]
+    (NaN when no robust design exists), optionally with another emergency box."""
+    import dataclasses
+    import math
+
+    import numpy as np
+
+    from companion.robust_design import design_robust
+    from companion.sets import SetComputationError, design_sets
+
+    s = rung_scenario(name, 10.0)
+    if emergency_box_ft is not None:
+        lim = dataclasses.replace(s.limits, emergency_box_m=emergency_box_ft * FT)
+        s = dataclasses.replace(s, limits=lim)
+    try:
+        rd = design_robust(s, design_sets(s))
+    except SetComputationError:
+        return math.nan
+    hv = rd.xi_H[:, 0]
+    return float(np.min(rd.xi_h[hv > 0] / hv[hv > 0]))
+
+
 def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m tools.bench_robustness")
     ap.add_argument("rungs", nargs="*", help=f"rungs to fly (default all): {', '.join(RUNGS)}")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument(
+        "--speed-bounds",
+        action="store_true",
+        help="print each rung's robust nominal speed bound for emergency boxes of 5-10 ft",
+    )
     args = ap.parse_args(argv)
+    if args.speed_bounds:
+        for name in args.rungs or list(RUNGS):
+            row = [f"{b:g} ft {nominal_speed_bound(name, b):.2f}" for b in (5, 6, 7, 8, 10)]
+            print(f"{name:14s} " + "; ".join(row) + " [m/s]")
+        return 0
     out = bench_robustness(args.quick, args.rungs or None)
     print(out["table"])
     return 0
