@@ -282,6 +282,7 @@ def design_robust_cached(scenario: Scenario, design: SetsDesign) -> RobustDesign
         s.protection,
         s.emergency,
         s.belief,
+        s.rhc.horizon,  # the peers' further-state effect is over the horizon
         design.controller.K.tobytes(),
     )
     hit = _CACHE.get(key)
