@@ -9,18 +9,11 @@ broadcasts it (UTM_GLOBAL_POSITION every period, HEARTBEAT at 1 Hz; sysid = vehi
 3135, with its own altitude hold for planar plans): the team plans from one instant's states, as
 the scheme assumes (:class:`RuntimeOptions`, ``lead_s``).
 
-Time is injected (:class:`Clock`): :class:`MonotonicClock` on hardware, :class:`ScaledClock` for a
-SITL run faster than real time, :class:`ManualClock` for a re-run from a tlog. ``now()`` is the
-team time base [s, UTC-like], shared by all companions of a launch.
-
-The per-step computation (message intake, own state, peer list, scheme step, setpoint) lives in
-:class:`StepCore`; the live loop (:class:`CompanionRuntime`) and the re-run from a tlog
-(:func:`rerun_tlog`) call the same code, the message source being a live link or a tlog-backed
-link (STYLE section 1).
-
-Every step is recorded in the tlog as a DEBUG_FLOAT_ARRAY named ``fstep`` (never sent on a link):
-see :data:`STEP_FIELDS` for its layout. ``formation report``/``launch`` read mode and solve time
-from it.
+Time is injected (:class:`companion.clock.Clock`); the autopilot's boot clock is tracked by
+:class:`companion.clock.BootClock` (rate and offset, TIMESYNC where the stack answers it). The
+per-step computation lives in :class:`companion.step.StepCore`, shared with the re-run from a
+tlog; the setpoint stream is kept alive by :class:`companion.keepalive.SetpointKeeper`, a
+sender thread with its own deadline, whatever the solver or the reads are doing.
 """
 
 from __future__ import annotations
@@ -36,29 +29,27 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from companion.check import CheckReport, check_autopilot
+from companion.clock import Clock, ManualClock, MonotonicClock, ScaledClock, quantize_time
 from companion.config import Scenario
-from companion.local_problem import LocalProblemCache
-from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
-from companion.sets import SetsDesign, design_sets
-from mavlink_bridge.autopilot import (
-    AutopilotAdapter,
-    AutopilotError,
-    StateUnavailable,
-    make_adapter,
+from companion.scheme import Mode, StepResult
+from companion.sets import SetsDesign
+from companion.step import (
+    REASONS,
+    STEP_FIELDS,
+    STEP_NAME,
+    StepCore,
+    StepRecord,
+    decode_step_record,
+    team_origin_of,
 )
+from mavlink_bridge.autopilot import AutopilotError, StateUnavailable, make_adapter
 from mavlink_bridge.connection import Link, mavlink, open_connection
-from mavlink_bridge.geo import GeoOrigin
-from mavlink_bridge.peers import (
-    COMPANION_COMPID,
-    VELOCITY_RESOLUTION_M_S,
-    PeerTable,
-    encode_companion_heartbeat,
-    encode_utm_global_position,
-)
+from mavlink_bridge.peers import encode_companion_heartbeat, encode_utm_global_position
 from mavlink_bridge.tlog import TlogWriter
 
 __all__ = [
@@ -79,39 +70,11 @@ __all__ = [
     "STEP_NAME",
     "STEP_FIELDS",
     "REASONS",
+    "team_origin_of",
+    "open_runtime",
 ]
 
 log = logging.getLogger(__name__)
-
-STEP_NAME = b"fstep"
-REASONS = tuple(StepReason)
-# layout of the DEBUG_FLOAT_ARRAY "fstep" data (float32); time_usec = the step's now [us]
-STEP_FIELDS = {
-    "t_s": 0,  # scheme time k * Ts [s]
-    "mode": 1,  # logic state 0/1
-    "reason": 2,  # index into REASONS
-    "solve_ms": 3,
-    "u": 4,  # 4..6 commanded acceleration (n_axes used, NED) [m/s^2]
-    "pos": 7,  # 7..9 own position used (team frame, n_axes used) [m]
-    "vel": 10,  # 10..12 own velocity used [m/s]
-    "next_pos": 13,  # 13..15
-    "r_e": 16,  # 16..18 (nan when nominal)
-    "n_neighbours": 19,
-    "neighbours": 20,  # 20..27
-    "n_stale": 28,
-    "stale": 29,  # 29..36
-    "late_ms": 37,  # step start - scheduled start [ms, wall]
-    "state_age_s": 38,  # age of the own state used [s, clock]
-    "step": 39,  # k
-}
-_MAX_IDS = 8
-
-
-def quantize_time(t: float) -> float:
-    """Team time on the tlog's 4 us grid (the stamp's low 2 bits are the link id)."""
-    return (int(round(t * 1e6)) & ~3) / 1e6
-
-
 _HEAVY_MODULES = ("cvxpy", "matplotlib", "tqdm", "hypothesis", "pytest")
 
 
@@ -124,83 +87,6 @@ def _vm_rss_kb() -> int | None:
     except (OSError, ValueError):
         return None
     return None
-
-
-# ---------------------------------------------------------------------------------------------
-# clocks
-# ---------------------------------------------------------------------------------------------
-class Clock(Protocol):
-    """Time source of the runtime: the team time base [s]."""
-
-    def now(self) -> float:
-        """Current team time [s]."""
-
-    def sleep_until(self, t: float) -> None:
-        """Block until ``now() >= t``."""
-
-    def wall_s(self, dt: float) -> float:
-        """Real seconds that ``dt`` clock seconds take (for bounded waits)."""
-
-
-class ScaledClock:
-    """``now = ref_utc + (monotonic - ref_mono) * speedup``.
-
-    All processes of a launch pass the same ``ref_mono``/``ref_utc`` (CLOCK_MONOTONIC is shared
-    by the processes of one machine), so they share one team time base.
-    """
-
-    def __init__(
-        self,
-        speedup: float = 1.0,
-        ref_mono: float | None = None,
-        ref_utc: float | None = None,
-        *,
-        monotonic: Callable[[], float] = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
-    ) -> None:
-        if not speedup > 0 or not math.isfinite(speedup):
-            raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
-        self.speedup = float(speedup)
-        self._mono = monotonic
-        self._sleep = sleep
-        self.ref_mono = monotonic() if ref_mono is None else float(ref_mono)
-        self.ref_utc = time.time() if ref_utc is None else float(ref_utc)
-
-    def now(self) -> float:
-        return self.ref_utc + (self._mono() - self.ref_mono) * self.speedup
-
-    def sleep_until(self, t: float) -> None:
-        while True:
-            rem = t - self.now()
-            if rem <= 0:
-                return
-            self._sleep(self.wall_s(rem))
-
-    def wall_s(self, dt: float) -> float:
-        return max(0.0, dt) / self.speedup
-
-
-class MonotonicClock(ScaledClock):
-    """Real time: UTC at start plus monotonic elapsed time (never jumps with NTP)."""
-
-    def __init__(self) -> None:
-        super().__init__(1.0)
-
-
-class ManualClock:
-    """A clock set by its user (tlog re-run, unit tests): ``sleep_until`` jumps."""
-
-    def __init__(self, t: float = 0.0) -> None:
-        self.t = float(t)
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> None:
-        self.t = max(self.t, float(t))
-
-    def wall_s(self, dt: float) -> float:
-        return 0.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -300,380 +186,6 @@ class RuntimeOptions:
     ready_tolerance_m: float = 0.3
     lead_s: float | None = None
     peer_wait_s: float | None = None
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """A decoded ``fstep`` record."""
-
-    k: int
-    now_s: float
-    t_s: float
-    mode: int
-    reason: str
-    solve_ms: float
-    u: np.ndarray
-    pos_m: np.ndarray
-    vel_m_s: np.ndarray
-    next_pos_m: np.ndarray
-    r_e_m: np.ndarray
-    neighbours: tuple[int, ...]
-    stale: tuple[int, ...]
-    late_ms: float
-    state_age_s: float
-
-
-def decode_step_record(msg: Any, n_axes: int) -> StepRecord:
-    """DEBUG_FLOAT_ARRAY ``fstep`` -> :class:`StepRecord`."""
-    d = np.asarray(msg.data, dtype=float)
-    f = STEP_FIELDS
-    nn, ns = int(d[f["n_neighbours"]]), int(d[f["n_stale"]])
-    return StepRecord(
-        k=int(round(d[f["step"]])),
-        now_s=int(msg.time_usec) * 1e-6,
-        t_s=float(d[f["t_s"]]),
-        mode=int(d[f["mode"]]),
-        reason=REASONS[int(d[f["reason"]])].value,
-        solve_ms=float(d[f["solve_ms"]]),
-        u=d[f["u"] : f["u"] + n_axes].copy(),
-        pos_m=d[f["pos"] : f["pos"] + n_axes].copy(),
-        vel_m_s=d[f["vel"] : f["vel"] + n_axes].copy(),
-        next_pos_m=d[f["next_pos"] : f["next_pos"] + n_axes].copy(),
-        r_e_m=d[f["r_e"] : f["r_e"] + n_axes].copy(),
-        neighbours=tuple(int(v) for v in d[f["neighbours"] : f["neighbours"] + nn]),
-        stale=tuple(int(v) for v in d[f["stale"] : f["stale"] + ns]),
-        late_ms=float(d[f["late_ms"]]),
-        state_age_s=float(d[f["state_age_s"]]),
-    )
-
-
-def team_origin_of(scenario: Scenario) -> GeoOrigin:
-    tf = scenario.team_frame
-    return GeoOrigin(tf.lat_deg, tf.lon_deg, tf.alt_m)
-
-
-# ---------------------------------------------------------------------------------------------
-# the per-step core (shared by the live loop and the tlog re-run)
-# ---------------------------------------------------------------------------------------------
-class StepCore:
-    """Message intake and one control step for vehicle ``index`` (no sockets, no clock).
-
-    Parameters
-    ----------
-    scenario : Scenario
-    index : int
-        Row of the vehicle in ``scenario.vehicles``.
-    adapter : AutopilotAdapter
-        Holds the own state (its ``process`` is fed every message).
-    design : SetsDesign, optional
-    max_state_age_s : float
-        Own state older than this -> BAD_STATE step (NaN state to the scheme, which keeps or
-        starts its emergency stop).
-    xi_v_tolerance : float
-        Passed to the scheme (:class:`VehicleScheme`): measured velocities at most this
-        fraction outside Xi_v are scaled back onto it, so that sim, launch and replay treat
-        them alike.
-    """
-
-    def __init__(
-        self,
-        scenario: Scenario,
-        index: int,
-        adapter: AutopilotAdapter,
-        design: SetsDesign | None = None,
-        max_state_age_s: float = 0.5,
-        xi_v_tolerance: float = 0.02,
-    ) -> None:
-        self.scenario = scenario
-        self.index = index
-        self.vehicle = scenario.vehicles[index]
-        self.id = self.vehicle.id
-        self.n = scenario.model.dimensions
-        self.period_s = scenario.model.period_s
-        self.origin = team_origin_of(scenario)
-        self.adapter = adapter
-        self.design = design if design is not None else design_sets(scenario)
-        self.xi_v_tolerance = xi_v_tolerance
-        self.scheme = self._new_scheme()
-        self._projections_before = 0  # counted by schemes replaced in reset_plan
-        self.peers = PeerTable(scenario.rhc.peer_timeout_s, self.id, self.origin)
-        self.max_state_age_s = max_state_age_s
-        self.z_hold_ned_m = float(self.vehicle.position_m[2])
-        self.bad_state_steps = 0
-        self.consecutive_bad = 0
-        self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
-        self._boot_clock: tuple[float | None, float, float] = (None, -math.inf, -math.inf)
-        self._clear_commands()
-
-    def _clear_commands(self) -> None:
-        # the command in force since _u_prev_at (a step's state time) and the one before it
-        self._u_prev = np.zeros(self.n)
-        self._u_prev_at = -math.inf
-        self._u_before = np.zeros(self.n)
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
-
-    def reset_plan(self) -> None:
-        """Forget the previous plan (warm start) and the emergency latch: after a link loss
-        nothing computed before it is reused."""
-        self._projections_before += self.scheme.velocity_projections
-        self.scheme = self._new_scheme(self.scheme.cache)
-        self._clear_commands()
-
-    def _new_scheme(self, cache: LocalProblemCache | None = None) -> VehicleScheme:
-        # peers' velocities arrive in UTM_GLOBAL_POSITION's cm/s steps (right-of-way rule)
-        return VehicleScheme(
-            self.scenario,
-            self.index,
-            design=self.design,
-            cache=cache,
-            xi_v_tolerance=self.xi_v_tolerance,
-            peer_velocity_resolution_m_s=VELOCITY_RESOLUTION_M_S,
-        )
-
-    def warm_up(self, t_ref_s: float) -> None:
-        """Build and solve P_i(t) once from the current state on a throw-away scheme that
-        shares the model cache, so that step 0 does not pay for building the HiGHS model."""
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return
-        n = self.n
-        x = np.concatenate([st.pos_ned_m[:n], st.vel_ned_m_s[:n]])
-        self._new_scheme(self.scheme.cache).step(0.0, x, self.peer_infos(t_ref_s))
-
-    def set_last_command(self, u: np.ndarray) -> None:
-        """The acceleration actually commanded at the last step (n,) (a re-run sets the
-        recorded one)."""
-        self._u_prev = np.asarray(u, dtype=float).reshape(self.n).copy()
-
-    def feed(self, msg: Any, now_s: float) -> None:
-        """One received message (autopilot or peer) at team time ``now_s``."""
-        self.adapter.process(msg)
-        if getattr(self.adapter, "_lpn", None) is msg:  # an own state the adapter accepted
-            self._track_boot_clock(int(msg.time_boot_ms) * 1e-3, now_s)
-        if msg.get_srcComponent() == COMPANION_COMPID and msg.get_srcSystem() != self.id:
-            self.peers.update(msg, now_s)
-
-    def _track_boot_clock(self, boot_s: float, rx_s: float) -> None:
-        """Team time of the autopilot's ``time_boot_ms``: the smallest receive delay seen
-        (a minimum that may creep up by 1 ms/s, for drift; reset by a reboot or a clock step).
-
-        A state read after it queued (the loop does not read while a step solves and waits for
-        its send time) is then dated when it was measured, not when it was read: dated by the
-        read, the prediction to the step's time fell short by the queueing time (12 ms, 1 cm at
-        the paper's speed, more than the paper scenario's first-steps margin)."""
-        d = rx_s - boot_s
-        off, boot_prev, rx_prev = self._boot_clock
-        if off is None or boot_s < boot_prev or d > off + 1.0:
-            off = d
-        else:
-            off = min(d, off + 1e-3 * max(0.0, rx_s - rx_prev))
-        self._boot_clock = (off, boot_s, rx_s)
-
-    def own_state(self) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """(pos (3,), vel (3,), age_s) in the team frame, or None if unavailable."""
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return None
-        return st.pos_ned_m, st.vel_ned_m_s, self.adapter.state_age_s()
-
-    @property
-    def velocity_projections(self) -> int:
-        """Measured velocities the scheme scaled back onto Xi_v, over this companion's life."""
-        return self._projections_before + self.scheme.velocity_projections
-
-    def peer_infos(self, now_s: float) -> list[PeerInfo]:
-        n = self.n
-        out = []
-        for p in self.peers.snapshot(now_s):
-            out.append(
-                PeerInfo(
-                    id=p.sysid,
-                    x=np.concatenate([p.pos_ned_m[:n], p.vel_ned_m_s[:n]]),
-                    emergency=p.emergency,
-                    r_e_pos_m=None if p.r_e_pos_ned_m is None else p.r_e_pos_ned_m[:n],
-                    stale=p.stale,
-                    age_s=p.age_s,
-                )
-            )
-        return out
-
-    def predict_own(self, t_ref_s: float) -> tuple[np.ndarray, float]:
-        """Own state (2 n,) at team time ``t_ref_s``, predicted from the last autopilot sample
-        with the model (1) and the commands in force: the previous step's command since that
-        step's state time, the one before it until then (a sample older than the last switch).
-
-        Returns ``(x, |dt|)``; x is NaN when there is no sample or it is older (or newer) than
-        ``max_state_age_s``. Pure in the fed messages and ``t_ref_s`` (a re-run reproduces it).
-        """
-        n = self.n
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return np.full(2 * n, np.nan), math.inf
-        t = st.received_at_s
-        off = self._boot_clock[0]
-        if off is not None:  # when it was measured (see _track_boot_clock), never after the read
-            t = min(t, st.time_boot_ms * 1e-3 + off)
-        dt = t_ref_s - t
-        if not abs(dt) <= self.max_state_age_s:
-            return np.full(2 * n, np.nan), abs(dt)
-        p = np.array(st.pos_ned_m[:n], dtype=float)
-        v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        if t < self._u_prev_at < t_ref_s:  # the sample predates the last command's switch
-            h = self._u_prev_at - t
-            p, v = p + v * h + 0.5 * self._u_before * h * h, v + self._u_before * h
-            t = self._u_prev_at
-        h = t_ref_s - t
-        p, v = p + v * h + 0.5 * self._u_prev * h * h, v + self._u_prev * h
-        return np.concatenate([p, v]), abs(dt)
-
-    def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
-        """Scheme step ``k`` (scheme time k Ts, the formation reference r(k Ts)) for the own
-        state at team time ``t_ref_s``: the moment its command takes effect (the runtime sends
-        it then), so that the plan's x_0 is the state the command acts on.
-
-        Everything is brought to ``t_ref_s``: the own state by :meth:`predict_own`, the peers
-        dead-reckoned to it. Only ``t_ref_s`` and the receive stamps enter, so a re-run from
-        the tlog reproduces the step.
-
-        Returns
-        -------
-        (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
-        """
-        x, age = self.predict_own(t_ref_s)
-        if np.all(np.isfinite(x)):
-            self.consecutive_bad = 0
-        else:
-            self.bad_state_steps += 1
-            self.consecutive_bad += 1
-        res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
-        if np.all(np.isfinite(res.u)):
-            self._u_before = self._u_prev
-            self._u_prev = np.asarray(res.u, dtype=float).copy()
-            self._u_prev_at = t_ref_s
-        return res, x, age
-
-    def discard_command(self) -> None:
-        """The last step's command was not sent: the one before stays in force."""
-        self._u_before, self._u_prev, self._u_prev_at = self._undo
-
-    def accel_ned(self, res: StepResult) -> np.ndarray:
-        """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""
-        a = np.zeros(3)
-        a[: self.n] = res.u
-        return a
-
-    def record(
-        self, k: int, now_us: int, res: StepResult, x: np.ndarray, age: float, late_ms: float
-    ) -> Any:
-        """The ``fstep`` DEBUG_FLOAT_ARRAY of one step (packed, ready for the tlog)."""
-        n = self.n
-        d = [math.nan] * 58
-        f = STEP_FIELDS
-        d[f["t_s"]] = res.t_s
-        d[f["mode"]] = int(res.mode)
-        d[f["reason"]] = REASONS.index(res.reason)
-        d[f["solve_ms"]] = 1e3 * res.solve_time_s
-        for j in range(n):
-            d[f["u"] + j] = res.u[j]
-            d[f["pos"] + j] = x[j]
-            d[f["vel"] + j] = x[n + j]
-            d[f["next_pos"] + j] = res.next_pos_m[j]
-            if res.r_e_pos_m is not None:
-                d[f["r_e"] + j] = res.r_e_pos_m[j]
-        nb = res.neighbours[:_MAX_IDS]
-        d[f["n_neighbours"]] = len(nb)
-        for j, i in enumerate(nb):
-            d[f["neighbours"] + j] = i
-        sp = res.stale_peers[:_MAX_IDS]
-        d[f["n_stale"]] = len(sp)
-        for j, i in enumerate(sp):
-            d[f["stale"] + j] = i
-        d[f["late_ms"]] = late_ms
-        d[f["state_age_s"]] = age if math.isfinite(age) else -1.0
-        d[f["step"]] = k
-        msg = self._enc.debug_float_array_encode(now_us, STEP_NAME, k & 0xFFFF, d)
-        msg.pack(self._enc)
-        return msg
-
-
-# ---------------------------------------------------------------------------------------------
-# --check
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CheckReport:
-    """What ``formation companion --check`` found (no arming, no setpoints)."""
-
-    ok: bool
-    lines: tuple[str, ...]
-
-
-def check_autopilot(
-    ap: AutopilotAdapter, clock: Clock, timeout_s: float = 10.0, lpn_hz: float = 50.0
-) -> CheckReport:
-    """Heartbeat, mode, streams and frames of an autopilot, without arming.
-
-    Checks: an autopilot HEARTBEAT (compid 1) and its sysid, autopilot type and current mode;
-    SET_MESSAGE_INTERVAL accepted for LOCAL_POSITION_NED; LOCAL_POSITION_NED arriving (rate
-    measured); a local origin (GPS_GLOBAL_ORIGIN or HOME_POSITION); the team-frame position.
-    """
-    lines: list[str] = []
-    ok = True
-    try:
-        sysid, compid = ap.wait_heartbeat(timeout_s)
-    except AutopilotError as e:
-        return CheckReport(False, (f"FAIL heartbeat: {e}",))
-    hb = ap._hb  # noqa: SLF001 - the adapter keeps the last heartbeat
-    lines.append(
-        f"ok   heartbeat sysid={sysid} compid={compid} autopilot={hb.autopilot} "
-        f"type={hb.type} custom_mode={hb.custom_mode} armed={ap.armed()} "
-        f"in {ap.CONTROL_MODE_NAME}={ap.in_control_mode()}"
-    )
-    if sysid != ap.link.source_system:
-        lines.append(
-            f"WARN autopilot sysid {sysid} != companion sysid {ap.link.source_system} "
-            "(set MAV_SYS_ID / SYSID_THISMAV = vehicle id)"
-        )
-    res = ap.request_streams({"LOCAL_POSITION_NED": lpn_hz, "HEARTBEAT": 1.0})
-    for name, r in res.items():
-        good = not isinstance(r, Exception)
-        lines.append(f"{'ok  ' if good else 'WARN'} stream {name}: {r}")
-    have_origin = ap.request_origin(timeout_s=min(3.0, timeout_s))
-    lines.append(
-        ("ok   local origin " + str(ap.local_origin()))
-        if have_origin
-        else "FAIL no GPS_GLOBAL_ORIGIN / HOME_POSITION"
-    )
-    ok &= have_origin
-    n0 = ap.counters().state_ok
-    t0 = clock.now()
-    r0 = time.monotonic()
-    while clock.now() - t0 < 1.0 and time.monotonic() - r0 < 5.0:
-        ap.pump(0.05)
-    rate = (ap.counters().state_ok - n0) / max(clock.now() - t0, 1e-6)
-    good = rate >= 5.0
-    ok &= good
-    lines.append(
-        f"{'ok  ' if good else 'FAIL'} LOCAL_POSITION_NED (frame LOCAL_NED) at "
-        f"{rate:.1f} Hz; invalid {ap.counters().state_invalid}"
-    )
-    try:
-        st = ap.state()
-        lines.append(
-            f"ok   team-frame position NED {np.round(st.pos_ned_m, 2).tolist()} m, "
-            f"velocity {np.round(st.vel_ned_m_s, 2).tolist()} m/s"
-        )
-    except StateUnavailable as e:
-        ok = False
-        lines.append(f"FAIL state: {e}")
-    lines.append(
-        f"info setpoint timeout of this stack: {ap.SETPOINT_TIMEOUT_S} s; the companion "
-        "streams every control period and brakes on exit"
-    )
-    return CheckReport(ok, tuple(lines))
 
 
 # ---------------------------------------------------------------------------------------------
