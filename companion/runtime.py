@@ -18,6 +18,7 @@ sender thread with its own deadline, whatever the solver or the reads are doing.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import json
 import logging
@@ -26,6 +27,7 @@ import os
 import select
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +38,15 @@ import numpy as np
 from companion.check import CheckReport, check_autopilot
 from companion.clock import Clock, ManualClock, MonotonicClock, ScaledClock, quantize_time
 from companion.config import Scenario
+from companion.keepalive import (
+    BRAKE,
+    VELACCEL,
+    VELOCITY,
+    CommandPlan,
+    KeeperParams,
+    SetpointKeeper,
+    keeper_gap_s,
+)
 from companion.scheme import Mode, StepResult
 from companion.sets import SetsDesign
 from companion.step import (
@@ -123,9 +134,19 @@ class RuntimeOptions:
     vehicle_index : int
         Row in ``scenario.vehicles``.
     flavour : {"px4", "ardupilot"}
-    setpoint_mode : {"accel", "velaccel"}
+    setpoint_mode : {"auto", "accel", "velaccel"}
         Acceleration only (mask 3135), or the plan's next velocity with acceleration feed-forward
-        (mask 3079) for stacks that apply accelerations open loop.
+        (mask 3079) for stacks that apply accelerations open loop; "auto" = the stack's default
+        (:data:`DEFAULT_SETPOINT_MODE`: PX4 velaccel, ArduPilot accel; docs/DEPLOYMENT.md).
+    drain_budget_s : float
+        Longest a single read of the links may take [s, wall] before the loop looks at its
+        deadlines again (PX4 sends about 290 messages/s on its onboard link).
+    keeper : KeeperParams or None
+        The setpoint keep-alive; None: derived from the period and the stack's setpoint
+        timeout (:func:`companion.keepalive.keeper_gap_s`).
+    timesync_hz : float
+        TIMESYNC requests to the autopilot (0: none); the boot clock uses the answers where the
+        stack gives them, and a fit of the samples' stamps otherwise.
     duration_s : float or None
         Scheme time to fly after t0, then stop (None: until a signal).
     run_up_s : float
@@ -165,7 +186,7 @@ class RuntimeOptions:
 
     vehicle_index: int
     flavour: str = "px4"
-    setpoint_mode: str = "accel"
+    setpoint_mode: str = "auto"
     duration_s: float | None = None
     run_up_s: float = 5.0
     start_file: str | None = None
@@ -186,6 +207,49 @@ class RuntimeOptions:
     ready_tolerance_m: float = 0.3
     lead_s: float | None = None
     peer_wait_s: float | None = None
+    drain_budget_s: float = 0.02
+    keeper: KeeperParams | None = None
+    timesync_hz: float = 2.0
+
+
+# the setpoint mode of each stack when ``setpoint_mode = "auto"`` (docs/DEPLOYMENT.md section 3):
+# PX4 applies acceleration setpoints open loop (drag and lag are model mismatch, the SIH quad's
+# terminal speed at the nominal acceleration is below the formation's), ArduPilot closes its own
+# loop on them
+DEFAULT_SETPOINT_MODE = {"px4": "velaccel", "ardupilot": "accel"}
+
+
+def setpoint_mode_for(mode: str, flavour: str) -> str:
+    """``"auto"`` -> the stack's default; otherwise ``mode`` (checked)."""
+    if mode == "auto":
+        return DEFAULT_SETPOINT_MODE.get(flavour, "accel")
+    if mode not in ("accel", "velaccel"):
+        raise ValueError(f"setpoint mode must be auto, accel or velaccel, got {mode!r}")
+    return mode
+
+
+class _LockedTlog:
+    """The tlog shared by the loop and the keep-alive thread: one record at a time."""
+
+    def __init__(self, writer: TlogWriter) -> None:
+        self.writer = writer
+        self._lock = threading.Lock()
+
+    def write_frame(self, frame: bytes) -> None:
+        with self._lock:
+            self.writer.write_frame(frame)
+
+    def write_msg(self, msg: Any) -> None:
+        with self._lock:
+            self.writer.write_msg(msg)
+
+    def flush(self) -> None:
+        with self._lock:
+            self.writer.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self.writer.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -232,10 +296,11 @@ class CompanionRuntime:
         self.clock = clock
         self.ap_link = ap_link
         self.team_link = team_link
-        self.tlog = tlog
-        if tlog is not None:
-            ap_link.set_tlog(tlog)
-            team_link.set_tlog(tlog)
+        self.tlog = _LockedTlog(tlog) if tlog is not None else None
+        if self.tlog is not None:
+            ap_link.set_tlog(self.tlog)
+            team_link.set_tlog(self.tlog)
+        self.setpoint_mode = setpoint_mode_for(options.setpoint_mode, options.flavour)
         self.origin = team_origin_of(scenario)
         self._rx_t: float | None = None
         self.ap = make_adapter(options.flavour, ap_link, self.origin, clock=self._adapter_now)
@@ -269,6 +334,14 @@ class CompanionRuntime:
         self._fds = [f for f in (self._fd(ap_link), self._fd(team_link)) if f is not None]
         self._control_confirmed = False
         self.ready = False
+        kp = options.keeper or KeeperParams(
+            max_gap_s=keeper_gap_s(ts, self.ap.SETPOINT_TIMEOUT_S), row_grace_s=min(0.02, ts / 10)
+        )
+        self.keeper = SetpointKeeper(
+            self._send_plan_row, clock.now, clock.wall_s, kp, allowed=self._may_command
+        )
+        self._last_timesync = -math.inf
+        self.priority: dict = {}
 
     # -- helpers ----------------------------------------------------------------------------
     def _adapter_now(self) -> float:
@@ -339,20 +412,72 @@ class CompanionRuntime:
                 self.clock.sleep_until(deadline)
 
     def _drain(self) -> None:
-        # the receive time of each message is frozen (4 us grid) for both its tlog stamp and
-        # what the adapter / peer table store, so that a re-run sees the very same times
-        try:
-            for link in (self.ap_link, self.team_link):
-                for _ in range(1000):
-                    self._rx_t = quantize_time(self.clock.now())
-                    m = link.recv(None, 0.0)
-                    if m is None:
-                        break
-                    self.core.feed(m, self._rx_t)
-        finally:
-            self._rx_t = None
+        """Read what both links have, one message of each in turn, for at most
+        ``drain_budget_s`` of real time (a flood cannot hold the loop).
+
+        The receive time of each message is frozen (4 us grid) for both its tlog stamp and
+        what the adapter / peer table store, so that a re-run sees the very same times. Each
+        read and its intake happen under the keep-alive's lock: the keeper never sends on a
+        message that is recorded but not yet taken in (a heartbeat showing another mode)."""
+        r_end = time.monotonic() + self.o.drain_budget_s
+        links = [self.ap_link, self.team_link]
+        while links:
+            for link in list(links):
+                with self.keeper.lock:
+                    try:
+                        self._rx_t = quantize_time(self.clock.now())
+                        m = link.recv(None, 0.0)
+                        if m is not None:
+                            self.core.feed(m, self._rx_t)
+                    finally:
+                        self._rx_t = None
+                if m is None:
+                    links.remove(link)
+            if time.monotonic() >= r_end:
+                break
         if self.stats.first_heartbeat_wall is None and self.ap._hb is not None:  # noqa: SLF001
             self.stats.first_heartbeat_wall = time.monotonic()
+        self._timesync()
+
+    def _timesync(self) -> None:
+        """A TIMESYNC request (tc1 = 0, ts1 = team time [ns]) every 1 / timesync_hz."""
+        hz = self.o.timesync_hz
+        now = self.clock.now()
+        if hz <= 0 or self.ap.target_system is None or now - self._last_timesync < 1.0 / hz:
+            return
+        self._last_timesync = now
+        try:
+            with self.ap_link.lock:
+                self.ap_link.mav.timesync_send(0, int(now * 1e9))
+        except (OSError, ValueError) as e:
+            log.debug("vehicle %d: TIMESYNC: %s", self.id, e)
+
+    def _may_command(self) -> bool:
+        """The keep-alive may send: not once the autopilot has shown it left control mode."""
+        return not self._control_confirmed or self.ap.in_control_mode()
+
+    def _send_plan_row(self, plan: CommandPlan, row: int) -> None:
+        """One setpoint of ``plan`` (called by the keeper, under its lock)."""
+        tb = self._time_boot_ms()
+        n = self.n
+        if plan.kind == BRAKE or row >= plan.rows:
+            self.ap.send_velocity_zero(tb)
+        else:
+            a3, v3 = np.zeros(3), np.zeros(3)
+            a3[:n] = plan.accel[row]
+            v3[:n] = plan.vel[row]
+            if plan.kind == VELOCITY:
+                self.ap.send_velocity_accel_setpoint(
+                    v3, np.zeros(3), tb, z_hold_ned_m=self.core.z_hold_ned_m
+                )
+            elif plan.kind == VELACCEL and np.all(np.isfinite(v3)):
+                self.ap.send_velocity_accel_setpoint(v3, a3, tb, z_hold_ned_m=self._zh())
+            else:
+                self.ap.send_accel_setpoint(a3, tb, z_hold_ned_m=self._zh())
+        self._mark_setpoint()
+
+    def _send_brake(self) -> None:
+        self.keeper.send_plan(CommandPlan.brake(self.clock.now(), self.period_s, self.n))
 
     def _time_boot_ms(self) -> int:
         return int(self.clock.now() * 1000) & 0xFFFFFFFF
@@ -362,10 +487,11 @@ class CompanionRuntime:
             self.stats.first_setpoint_wall = time.monotonic()
 
     def _send_velocity(self, vel_ned: np.ndarray) -> None:
-        self.ap.send_velocity_accel_setpoint(
-            vel_ned, np.zeros(3), self._time_boot_ms(), z_hold_ned_m=self.core.z_hold_ned_m
-        )
-        self._mark_setpoint()
+        """A staging velocity target, in force for one period (then a brake)."""
+        n = self.n
+        v = np.asarray(vel_ned, dtype=float)[:n].reshape(1, n)
+        plan = CommandPlan(self.clock.now(), self.period_s, VELOCITY, np.zeros((1, n)), v)
+        self.keeper.send_plan(plan)
 
     def _broadcast(self, now: float, x: np.ndarray | None = None) -> None:
         """UTM_GLOBAL_POSITION (+ HEARTBEAT at 1 Hz). With ``x`` (2 n,) the state at ``now``
@@ -433,6 +559,20 @@ class CompanionRuntime:
             },
             "first_setpoint_after_heartbeat_s": fs,
             "bad_state_steps": self.core.bad_state_steps,
+            "setpoint_mode": self.setpoint_mode,
+            "keepalive": {
+                "sends": self.keeper.sends,
+                "brakes": self.keeper.brakes,
+                "errors": self.keeper.errors,
+                "realtime": self.keeper.realtime,
+                "max_gap_s": self.keeper.p.max_gap_s,
+            },
+            "priority": self.priority,
+            "boot_clock": {
+                "rate": self.core.boot_clock.rate,
+                "timesync": self.core.boot_clock.using_timesync,
+                "resets": self.core.boot_clock.resets,
+            },
             "velocity_projections": self.core.velocity_projections,
             "heavy_modules": sorted(m for m in _HEAVY_MODULES if m in sys.modules),
             "vm_rss_kb": _vm_rss_kb(),
@@ -540,7 +680,7 @@ class CompanionRuntime:
         n = self.n
         ref, vref = self._staging_ref(now)
         if st is None:
-            self.ap.send_velocity_zero(self._time_boot_ms())
+            self._send_brake()
             return False
         pos, vel, _ = st
         err = ref - pos[:n]
@@ -559,6 +699,7 @@ class CompanionRuntime:
     def run(self) -> ExitCode:
         """Fly; returns the exit code (the tlog is flushed on every path)."""
         self.write_status()
+        self.keeper.start()
         try:
             return self._run()
         except _Stop as e:
@@ -570,6 +711,7 @@ class CompanionRuntime:
             self.stats.exit_reason = f"start-up failed: {e}"
             return ExitCode.STARTUP_FAILED
         finally:
+            self.keeper.stop()
             self._set_phase(Phase.DONE, self.stats.exit_reason)
             self.write_status()
             if self.tlog is not None:
@@ -578,6 +720,11 @@ class CompanionRuntime:
     def _run(self) -> ExitCode:
         o, ap = self.o, self.ap
         self.startup()
+        # the warm-up solve (building the HiGHS model can take a period or more) before any
+        # setpoint streams and before the mode switch: nothing waits on it here
+        t_w = quantize_time(self.clock.now())
+        self._note(f"warmup {round(t_w * 1e6)}")
+        self.core.warm_up(t_w)
         self._set_phase(Phase.STAGING)
         ts = self.period_s
         lead, wait = self.lead_s, self.peer_wait_s
@@ -599,7 +746,7 @@ class CompanionRuntime:
                     self._resume_phase = self.phase
                     lost_since = now
                     self._set_phase(Phase.LINK_LOST, f"no autopilot heartbeat for {hb_age:.1f} s")
-                ap.send_velocity_zero(self._time_boot_ms())  # harmless if nobody listens
+                self._send_brake()  # harmless if nobody listens
                 next_t = now + ts
                 continue
             if self.phase is Phase.LINK_LOST:
@@ -609,6 +756,7 @@ class CompanionRuntime:
                         f"{ap.CONTROL_MODE_NAME} (custom_mode "
                         f"{ap.custom_mode}): not commanding"
                     )
+                    self.keeper.disable()
                     log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
                     return ExitCode.AUTOPILOT_LOST
                 st = self.core.own_state()
@@ -619,7 +767,7 @@ class CompanionRuntime:
                 ):
                     if ap.local_origin() is None:
                         ap.request_origin(timeout_s=1.0)
-                    ap.send_velocity_zero(self._time_boot_ms())
+                    self._send_brake()
                     next_t = now + ts
                     continue
                 self.core.reset_plan()
@@ -634,6 +782,7 @@ class CompanionRuntime:
                     f"autopilot left {ap.CONTROL_MODE_NAME} (custom_mode {ap.custom_mode}, "
                     f"armed {ap.armed()}): companion stops commanding"
                 )
+                self.keeper.disable()
                 log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
                 self._note(f"left {ap.CONTROL_MODE_NAME}: stop")
                 return ExitCode.LEFT_CONTROL_MODE
@@ -655,9 +804,6 @@ class CompanionRuntime:
                     ready_since = ready_since if ready_since is not None else now
                     if not ready_printed:
                         ready_printed = True
-                        t_w = quantize_time(now)
-                        self._note(f"warmup {round(t_w * 1e6)}")
-                        self.core.warm_up(t_w)
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s
@@ -709,16 +855,17 @@ class CompanionRuntime:
                 self.core.discard_command()
                 next_t = self.clock.now()
                 continue
-            tb = self._time_boot_ms()
-            if o.setpoint_mode == "velaccel" and np.all(np.isfinite(x)):
-                vel = np.zeros(3)
-                vel[: self.n] = x[self.n :] + res.u * ts
-                ap.send_velocity_accel_setpoint(vel, accel, tb, z_hold_ned_m=self._zh())
-            else:
-                ap.send_accel_setpoint(accel, tb, z_hold_ned_m=self._zh())
             late_ms = 1e3 * self.clock.wall_s(late)
-            if self.tlog is not None:
-                self.tlog.write_msg(self.core.record(k, t_us, res, x, age, late_ms))
+            plan = self.core.plan_in_force
+            with self.keeper.lock:  # the setpoint and its step record, nothing between them
+                if plan is None or not np.all(np.isfinite(accel)):
+                    self._send_brake()
+                elif self.setpoint_mode == "velaccel":
+                    self.keeper.send_plan(dataclasses.replace(plan, kind=VELACCEL))
+                else:
+                    self.keeper.send_plan(plan)
+                if self.tlog is not None:
+                    self.tlog.write_msg(self.core.record(k, t_us, res, x, age, late_ms))
             self.stats.late_ms.append(late_ms)
             self.stats.steps += 1
             k_last = k
@@ -744,15 +891,17 @@ class CompanionRuntime:
         was = self.phase
         self._set_phase(Phase.STOPPING, self.stats.exit_reason)
         if was is Phase.LINK_LOST or not self._control_confirmed:
+            self.keeper.disable()
             return
         end = self.clock.now() + self.o.stop_s
         r_end = time.monotonic() + 3.0
         while self.clock.now() < end and time.monotonic() < r_end:
             try:
-                self.ap.send_velocity_zero(self._time_boot_ms())
+                self._send_brake()
             except (OSError, ValueError, AutopilotError):
                 break
             self.pump_until(self.clock.now() + min(self.period_s, 0.1), max_wall_s=0.2)
+        self.keeper.disable()  # the stack's hold mode from here: no more setpoints
         try:
             if self.ap.in_control_mode():
                 self.ap.hold(timeout_s=1.0)

@@ -20,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from companion.clock import BootClock
 from companion.config import Scenario
+from companion.keepalive import ACCEL, CommandPlan, integrate_plans
 from companion.local_problem import LocalProblemCache
-from companion.scheme import PeerInfo, StepReason, StepResult, VehicleScheme
+from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
 from companion.sets import SetsDesign, design_sets
 from mavlink_bridge.autopilot import AutopilotAdapter, StateUnavailable
 from mavlink_bridge.connection import mavlink
@@ -163,15 +165,20 @@ class StepCore:
         self.bad_state_steps = 0
         self.consecutive_bad = 0
         self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
-        self._boot_clock: tuple[float | None, float, float] = (None, -math.inf, -math.inf)
+        self.boot_clock = BootClock()
         self._clear_commands()
 
     def _clear_commands(self) -> None:
-        # the command in force since _u_prev_at (a step's state time) and the one before it
-        self._u_prev = np.zeros(self.n)
-        self._u_prev_at = -math.inf
-        self._u_before = np.zeros(self.n)
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
+        # the plan in force since its t_s (the last step's state time) and the one before it
+        self._plan: CommandPlan | None = None
+        self._plan_before: CommandPlan | None = None
+        self._undo = (self._plan_before, self._plan)
+
+    @property
+    def plan_in_force(self) -> CommandPlan | None:
+        """The last step's :class:`CommandPlan` (what the keep-alive sends when the loop does
+        not)."""
+        return self._plan
 
     def reset_plan(self) -> None:
         """Forget the previous plan (warm start) and the emergency latch: after a link loss
@@ -192,44 +199,52 @@ class StepCore:
         )
 
     def warm_up(self, t_ref_s: float) -> None:
-        """Build and solve P_i(t) once from the current state on a throw-away scheme that
-        shares the model cache, so that step 0 does not pay for building the HiGHS model."""
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return
+        """Build and solve P_i(t) once on a throw-away scheme that shares the model cache, so
+        that step 0 does not pay for building the HiGHS model.
+
+        From the configured initial states of the team (own and peers), which is what step 0
+        will see after the run-up: it needs no live data, so it runs before the setpoint stream
+        and the mode switch, and a re-run repeats it exactly. ``t_ref_s`` is kept for the
+        record (the tlog's "warmup" note)."""
         n = self.n
-        x = np.concatenate([st.pos_ned_m[:n], st.vel_ned_m_s[:n]])
-        self._new_scheme(self.scheme.cache).step(0.0, x, self.peer_infos(t_ref_s))
+        peers = [
+            PeerInfo(id=v.id, x=np.concatenate([v.position_m[:n], v.velocity_m_s[:n]]))
+            for v in self.scenario.vehicles
+            if v.id != self.id
+        ]
+        v = self.vehicle
+        x = np.concatenate([np.asarray(v.position_m[:n], float), v.velocity_m_s[:n]])
+        self._new_scheme(self.scheme.cache).step(0.0, x, peers)
 
     def set_last_command(self, u: np.ndarray) -> None:
         """The acceleration actually commanded at the last step (n,) (a re-run sets the
         recorded one)."""
-        self._u_prev = np.asarray(u, dtype=float).reshape(self.n).copy()
+        u = np.asarray(u, dtype=float).reshape(self.n)
+        if self._plan is not None:
+            self._plan = self._plan.with_row0(u)
 
     def feed(self, msg: Any, now_s: float) -> None:
         """One received message (autopilot or peer) at team time ``now_s``."""
         self.adapter.process(msg)
         if getattr(self.adapter, "_lpn", None) is msg:  # an own state the adapter accepted
-            self._track_boot_clock(int(msg.time_boot_ms) * 1e-3, now_s)
+            # dated when it was measured, not when it was read (the loop does not read while
+            # a step waits for its send time; dated by the read, the prediction to the step's
+            # time fell short by the queueing time: 1 cm at the paper's speed, issue 6)
+            self.boot_clock.add_sample(int(msg.time_boot_ms) * 1e-3, now_s)
+        elif msg.get_type() == "TIMESYNC" and self._is_timesync_answer(msg, now_s):
+            self.boot_clock.add_timesync(int(msg.tc1) * 1e-9, int(msg.ts1) * 1e-9, now_s)
         if msg.get_srcComponent() == COMPANION_COMPID and msg.get_srcSystem() != self.id:
             self.peers.update(msg, now_s)
 
-    def _track_boot_clock(self, boot_s: float, rx_s: float) -> None:
-        """Team time of the autopilot's ``time_boot_ms``: the smallest receive delay seen
-        (a minimum that may creep up by 1 ms/s, for drift; reset by a reboot or a clock step).
-
-        A state read after it queued (the loop does not read while a step solves and waits for
-        its send time) is then dated when it was measured, not when it was read: dated by the
-        read, the prediction to the step's time fell short by the queueing time (12 ms, 1 cm at
-        the paper's speed, more than the paper scenario's first-steps margin)."""
-        d = rx_s - boot_s
-        off, boot_prev, rx_prev = self._boot_clock
-        if off is None or boot_s < boot_prev or d > off + 1.0:
-            off = d
-        else:
-            off = min(d, off + 1e-3 * max(0.0, rx_s - rx_prev))
-        self._boot_clock = (off, boot_s, rx_s)
+    def _is_timesync_answer(self, msg: Any, now_s: float) -> bool:
+        """An autopilot's answer to our TIMESYNC (ts1 = our team time in ns, sent < 1 s ago);
+        its own requests (tc1 = 0) and answers to others are not."""
+        ad = self.adapter
+        if msg.get_srcComponent() != 1 or msg.get_srcSystem() != ad.target_system:
+            return False
+        if int(msg.tc1) <= 0:
+            return False
+        return 0.0 <= now_s - int(msg.ts1) * 1e-9 <= 1.0
 
     def own_state(self) -> tuple[np.ndarray, np.ndarray, float] | None:
         """(pos (3,), vel (3,), age_s) in the team frame, or None if unavailable."""
@@ -262,8 +277,9 @@ class StepCore:
 
     def predict_own(self, t_ref_s: float) -> tuple[np.ndarray, float]:
         """Own state (2 n,) at team time ``t_ref_s``, predicted from the last autopilot sample
-        with the model (1) and the commands in force: the previous step's command since that
-        step's state time, the one before it until then (a sample older than the last switch).
+        with the model (1) and the commands in force: the rows of the last step's plan since
+        that step's state time, the plan before it until then (a sample older than the last
+        switch); the same rows the keep-alive sends (:class:`companion.keepalive.CommandPlan`).
 
         Returns ``(x, |dt|)``; x is NaN when there is no sample or it is older (or newer) than
         ``max_state_age_s``. Pure in the fed messages and ``t_ref_s`` (a re-run reproduces it).
@@ -274,20 +290,15 @@ class StepCore:
         except StateUnavailable:
             return np.full(2 * n, np.nan), math.inf
         t = st.received_at_s
-        off = self._boot_clock[0]
-        if off is not None:  # when it was measured (see _track_boot_clock), never after the read
-            t = min(t, st.time_boot_ms * 1e-3 + off)
+        measured = self.boot_clock.to_team(st.time_boot_ms * 1e-3)
+        if measured is not None:  # when it was measured (see feed), never after the read
+            t = min(t, measured)
         dt = t_ref_s - t
         if not abs(dt) <= self.max_state_age_s:
             return np.full(2 * n, np.nan), abs(dt)
         p = np.array(st.pos_ned_m[:n], dtype=float)
         v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        if t < self._u_prev_at < t_ref_s:  # the sample predates the last command's switch
-            h = self._u_prev_at - t
-            p, v = p + v * h + 0.5 * self._u_before * h * h, v + self._u_before * h
-            t = self._u_prev_at
-        h = t_ref_s - t
-        p, v = p + v * h + 0.5 * self._u_prev * h * h, v + self._u_prev * h
+        p, v = integrate_plans(p, v, t, t_ref_s, self._plan, self._plan_before)
         return np.concatenate([p, v]), abs(dt)
 
     def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
@@ -310,16 +321,40 @@ class StepCore:
             self.bad_state_steps += 1
             self.consecutive_bad += 1
         res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
+        self._undo = (self._plan_before, self._plan)
         if np.all(np.isfinite(res.u)):
-            self._u_before = self._u_prev
-            self._u_prev = np.asarray(res.u, dtype=float).copy()
-            self._u_prev_at = t_ref_s
+            self._plan_before, self._plan = self._plan, self.command_plan(res, x, t_ref_s)
         return res, x, age
+
+    def command_plan(self, res: StepResult, x: np.ndarray, t_s: float) -> CommandPlan:
+        """What step ``res`` commands from ``t_s`` on (see :mod:`companion.keepalive`): a
+        nominal plan's inputs over its horizon, with the plan's velocities (the velocity +
+        feed-forward mode); anything else (emergency g(x, r_e), a recovery's command, no plan)
+        for one period. Pure."""
+        n, ts = self.n, self.period_s
+        u = np.asarray(res.u, dtype=float).reshape(1, n)
+        plan = res.plan
+        if (
+            res.mode is Mode.NOMINAL
+            and plan is not None
+            and plan.feasible
+            and plan.inputs_self is not None
+            and plan.states_self is not None
+            and np.allclose(plan.inputs_self[0], u[0], atol=1e-9)
+        ):
+            acc = np.array(plan.inputs_self, dtype=float)
+            vel = np.array(plan.states_self[1:, n:], dtype=float)
+            acc[0] = u[0]  # bit for bit what is sent
+            if np.all(np.isfinite(x)):
+                vel[0] = x[n:] + u[0] * ts
+        else:
+            acc = u.copy()
+            vel = (x[n:] + u[0] * ts).reshape(1, n) if np.all(np.isfinite(x)) else u * np.nan
+        return CommandPlan(float(t_s), ts, ACCEL, acc, vel)
 
     def discard_command(self) -> None:
         """The last step's command was not sent: the one before stays in force."""
-        self._u_before, self._u_prev, self._u_prev_at = self._undo
+        self._plan_before, self._plan = self._undo
 
     def accel_ned(self, res: StepResult) -> np.ndarray:
         """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""

@@ -16,6 +16,7 @@ injected ``clock`` and by real time, so a frozen simulated clock cannot hang it.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -233,6 +234,8 @@ class AutopilotAdapter:
         z_hold: ZHold | None = None,
     ) -> None:
         self.link = link
+        # sends may come from the companion's keep-alive thread too: one frame at a time
+        self._tx = getattr(link, "lock", None) or contextlib.nullcontext()
         self.team_origin = team_origin
         self.clock = clock
         self.target_system = target_system
@@ -409,9 +412,10 @@ class AutopilotAdapter:
             if not in_progress:
                 if attempts > retries:
                     raise CommandTimeout(cmd_id, attempts, elapsed)
-                self.link.mav.command_long_send(
-                    target, self.target_component, cmd_id, min(attempts, 255), *p
-                )
+                with self._tx:
+                    self.link.mav.command_long_send(
+                        target, self.target_component, cmd_id, min(attempts, 255), *p
+                    )
                 attempts += 1
                 self._n["commands_sent"] += 1
                 wait = min(per_try, timeout_s - elapsed)
@@ -509,24 +513,25 @@ class AutopilotAdapter:
     # -- setpoints --------------------------------------------------------------------------
     def _send_target(self, time_boot_ms: int, mask: int, vel: np.ndarray, acc: np.ndarray) -> None:
         target = self._require_target()
-        self.link.mav.set_position_target_local_ned_send(
-            int(time_boot_ms) & 0xFFFFFFFF,
-            target,
-            self.target_component,
-            FRAME_LOCAL_NED,
-            mask,
-            0.0,
-            0.0,
-            0.0,
-            float(vel[0]),
-            float(vel[1]),
-            float(vel[2]),
-            float(acc[0]),
-            float(acc[1]),
-            float(acc[2]),
-            0.0,
-            0.0,
-        )
+        with self._tx:
+            self.link.mav.set_position_target_local_ned_send(
+                int(time_boot_ms) & 0xFFFFFFFF,
+                target,
+                self.target_component,
+                FRAME_LOCAL_NED,
+                mask,
+                0.0,
+                0.0,
+                0.0,
+                float(vel[0]),
+                float(vel[1]),
+                float(vel[2]),
+                float(acc[0]),
+                float(acc[1]),
+                float(acc[2]),
+                0.0,
+                0.0,
+            )
         now = self.clock()
         self._last_setpoint_at = now
         self._setpoints_in_window = [t for t in self._setpoints_in_window if now - t <= 1.0] + [now]
@@ -766,9 +771,10 @@ class ArduPilotAdapter(AutopilotAdapter):
             if name in groups and hz > 0:
                 best[groups[name]] = max(best.get(groups[name], 0.0), float(hz))
         for stream, hz in best.items():
-            self.link.mav.request_data_stream_send(
-                target, self.target_component, stream, max(1, min(65535, round(hz))), 1
-            )
+            with self._tx:
+                self.link.mav.request_data_stream_send(
+                    target, self.target_component, stream, max(1, min(65535, round(hz))), 1
+                )
         return super().request_streams(rates_hz, timeout_s=timeout_s)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -96,7 +97,8 @@ class _TlogSink(Protocol):
 class Link:
     """A MAVLink 2 connection: send, bounded typed receive, counters, both-direction tlog hook.
 
-    Create with :func:`open_connection`. Not thread-safe: one loop owns a link.
+    Create with :func:`open_connection`. One loop owns a link's receive side; sends from another
+    thread (the companion's setpoint keep-alive) hold :attr:`lock`, which :meth:`send` takes.
 
     Parameters
     ----------
@@ -126,6 +128,7 @@ class Link:
         self._datagram = isinstance(conn, mavutil.mavudp)
         self.signing_enabled = False
         self.reject_bad_signature_always = True
+        self.lock = threading.RLock()  # one frame at a time on the wire (and in the tlog)
         conn.mav.set_send_callback(self._on_sent)
 
     # -- properties -------------------------------------------------------------------------
@@ -168,7 +171,8 @@ class Link:
         """Send a pymavlink message object (encoded with our sysid/compid, signed if enabled)."""
         if self._is_file:
             raise ConnectionError_(f"{self.url}: a replayed log cannot send")
-        self.conn.mav.send(msg)
+        with self.lock:
+            self.conn.mav.send(msg)
 
     def _read_datagram(self) -> Any | None:
         # One UDP datagram carries whole frames. Parse it alone and discard any partial frame

@@ -47,7 +47,19 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--start-file", default=None, help="JSON {t0_s} written by the launcher")
     p.add_argument("--status", default=None, help="JSON status file")
     p.add_argument("--run-up", type=float, default=5.0, help="run-up before t0 [s]")
-    p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
+    p.add_argument(
+        "--setpoint",
+        choices=("auto", "accel", "velaccel"),
+        default="auto",
+        help="setpoint mode: acceleration only, or velocity + acceleration feed-forward; "
+        "auto = the stack's default (PX4 velaccel, ArduPilot accel; docs/DEPLOYMENT.md)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=-5,
+        help="raise the process priority to this nice value where permitted (0 = leave it)",
+    )
     p.add_argument("--log-level", default="WARNING")
     return p
 
@@ -137,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConnectionError_, SigningKeyError, OSError) as e:
         print(f"formation companion: {e}", file=sys.stderr)
         return ExitCode.BAD_ARGS
+    from companion.keepalive import raise_priority
+
+    rt.priority = raise_priority(args.nice)
     rt.install_signal_handlers()
     code = rt.run()
     if rt.stats.exit_reason:

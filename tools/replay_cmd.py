@@ -99,7 +99,7 @@ def rerun_tlog(
         quantize_time,
         team_origin_of,
     )
-    from mavlink_bridge.autopilot import MASK_ACCEL, make_adapter
+    from mavlink_bridge.autopilot import MASK_ACCEL, MASK_VEL_ACCEL, make_adapter
     from mavlink_bridge.connection import open_connection
     from mavlink_bridge.peers import COMPANION_COMPID
 
@@ -133,7 +133,9 @@ def rerun_tlog(
                 continue
             typ = m.get_type()
             if typ == "SET_POSITION_TARGET_LOCAL_NED":
-                sent = np.array([m.afx, m.afy, m.afz])[:n] if m.type_mask == MASK_ACCEL else None
+                # the plan's u: acceleration only, or the feed-forward of velocity + acceleration
+                planned = m.type_mask in (MASK_ACCEL, MASK_VEL_ACCEL)
+                sent = np.array([m.afx, m.afy, m.afz])[:n] if planned else None
             elif typ == "STATUSTEXT" and "plan reset" in str(m.text):
                 core.reset_plan()
             elif typ == "STATUSTEXT" and str(m.text).startswith("warmup "):
