@@ -236,6 +236,8 @@ class World:
     airborne : start in the air at the config position and velocity, armed, cruising at that
         velocity until a client takes over (launcher convenience); default: landed at the
         take-off point, disarmed.
+    home_alt_offset_m : the ground under every take-off point (home) this much above the team
+        frame's origin altitude (uneven ground, a GPS altitude offset); default 0.
     """
 
     def __init__(
@@ -250,6 +252,7 @@ class World:
         physics: PhysicsParams | None = None,
         tau_s: float | None = None,
         airborne: bool = False,
+        home_alt_offset_m: float = 0.0,
     ):
         if flavour not in FLAVOURS:
             raise ValueError(f"flavour must be one of {FLAVOURS}, got {flavour!r}")
@@ -275,7 +278,7 @@ class World:
             lat, lon, alt = self.team_origin.to_geodetic(
                 np.array([vc.position_m[0], vc.position_m[1], 0.0])
             )
-            self.origins.append(GeoOrigin(lat, lon, alt))
+            self.origins.append(GeoOrigin(lat, lon, alt + float(home_alt_offset_m)))
             if airborne:
                 p0[k, 2] = min(float(vc.position_m[2]), -0.5)
                 v0[k] = vc.velocity_m_s
