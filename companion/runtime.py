@@ -341,6 +341,7 @@ class CompanionRuntime:
             self._send_plan_row, clock.now, clock.wall_s, kp, allowed=self._may_command
         )
         self._last_timesync = -math.inf
+        self._settled_since: float | None = None
         self.priority: dict = {}
 
     # -- helpers ----------------------------------------------------------------------------
@@ -487,10 +488,11 @@ class CompanionRuntime:
             self.stats.first_setpoint_wall = time.monotonic()
 
     def _send_velocity(self, vel_ned: np.ndarray) -> None:
-        """A staging velocity target, in force for one period (then a brake)."""
+        """A staging velocity target, in force for two periods (then a brake)."""
         n = self.n
-        v = np.asarray(vel_ned, dtype=float)[:n].reshape(1, n)
-        plan = CommandPlan(self.clock.now(), self.period_s, VELOCITY, np.zeros((1, n)), v)
+        # a hold-point P controller: good for a second period too if the next one is late
+        v = np.repeat(np.asarray(vel_ned, dtype=float)[:n].reshape(1, n), 2, axis=0)
+        plan = CommandPlan(self.clock.now(), self.period_s, VELOCITY, np.zeros((2, n)), v)
         self.keeper.send_plan(plan)
 
     def _broadcast(self, now: float, x: np.ndarray | None = None) -> None:
@@ -635,12 +637,28 @@ class CompanionRuntime:
                 ap.set_offboard_mode()  # GUIDED before arming: NAV_TAKEOFF needs it
                 self._wait_for(ap.in_control_mode, 5.0, "GUIDED in the HEARTBEAT")
             self._command_retry(ap.arm, "arm")
-            self._command_retry(lambda: ap.takeoff(alt_m), "take-off")
-            self._wait_for(
-                lambda: abs(self.core.own_state()[0][2] - self.core.z_hold_ned_m) < 0.5,
-                o.startup_timeout_s,
-                f"take-off to {alt_m:.1f} m",
-            )
+            # the take-off target and the wait band in one frame: the team frame's altitude
+            self._command_retry(lambda: ap.takeoff_to_team_altitude(alt_m), "take-off")
+            self._wait_for(self._takeoff_done, o.startup_timeout_s, f"take-off to {alt_m:.1f} m")
+
+    def _takeoff_done(self) -> bool:
+        """Within 0.5 m of the hold altitude (team frame), or the stack's take-off is over (no
+        climb for 2 s) within 3 m of it: a stack's own altitude hold may sit off by its own
+        error (0.2-0.9 m on PX4 SIH); the staging setpoints' altitude hold, in the team frame,
+        takes out the rest before the vehicle counts as ready."""
+        st = self.core.own_state()
+        if st is None:
+            return False
+        err = abs(float(st[0][2]) - self.core.z_hold_ned_m)
+        if err < 0.5:
+            return True
+        now = self.clock.now()
+        if err < 3.0 and abs(float(st[1][2])) < 0.2:
+            if self._settled_since is None:
+                self._settled_since = now
+            return now - self._settled_since >= 2.0
+        self._settled_since = None
+        return False
 
     def _command_retry(self, fn: Callable[[], Any], what: str, tries: int = 5) -> None:
         for i in range(tries):
@@ -691,8 +709,11 @@ class CompanionRuntime:
         v3 = np.zeros(3)
         v3[:n] = cmd
         self._send_velocity(v3)
+        alt_ok = n == 3 or abs(float(pos[2]) - self.core.z_hold_ned_m) < self.o.ready_tolerance_m
         return bool(
-            np.max(np.abs(err)) < self.o.ready_tolerance_m and np.linalg.norm(vel[:n] - vref) < 0.2
+            np.max(np.abs(err)) < self.o.ready_tolerance_m
+            and np.linalg.norm(vel[:n] - vref) < 0.2
+            and alt_ok
         )
 
     # -- the loop ---------------------------------------------------------------------------

@@ -168,20 +168,25 @@ class AutopilotCounters:
 class ZHold:
     """Altitude hold for planar plans (afz = 0 alone lets a real vehicle drift: MAVLINK_NOTES 1).
 
-    ``accel = kp_accel (z_ref - z) - kd_accel vz`` (clipped to +-max_accel_m_s2) for the
-    acceleration-only mode; ``vz = kp_vel (z_ref - z)`` (clipped to +-max_vel_m_s) for the
-    velocity + feed-forward mode. NED: z positive down.
+    ``accel = kp_accel e + ki_accel int(e) - kd_accel vz`` with e = z_ref - z (clipped to
+    +-max_accel_m_s2) for the acceleration-only mode: the integral takes out a stack's steady
+    thrust error (an acceleration applied open loop, as PX4 does, leaves a PD with a steady
+    altitude error); ``vz = kp_vel (z_ref - z)`` (clipped to +-max_vel_m_s) for the velocity +
+    feed-forward mode, where the stack's own velocity loop has the integrator. NED: z positive
+    down.
     """
 
     kp_accel: float = 1.0  # [1/s^2]
     kd_accel: float = 1.8  # [1/s]
+    ki_accel: float = 0.3  # [1/s^3]
+    max_integral_m_s2: float = 1.0  # anti-windup bound of ki_accel int(e)
     kp_vel: float = 1.0  # [1/s]
     max_accel_m_s2: float = 2.0
     max_vel_m_s: float = 1.0
 
-    def accel(self, z_m: float, vz_m_s: float, z_ref_m: float) -> float:
-        """Down acceleration command [m/s^2]."""
-        a = self.kp_accel * (z_ref_m - z_m) - self.kd_accel * vz_m_s
+    def accel(self, z_m: float, vz_m_s: float, z_ref_m: float, integral: float = 0.0) -> float:
+        """Down acceleration command [m/s^2] (``integral``: the ki term, kept by the adapter)."""
+        a = self.kp_accel * (z_ref_m - z_m) - self.kd_accel * vz_m_s + integral
         return float(np.clip(a, -self.max_accel_m_s2, self.max_accel_m_s2))
 
     def velocity(self, z_m: float, z_ref_m: float) -> float:
@@ -249,6 +254,8 @@ class AutopilotAdapter:
         self._origin: GeoOrigin | None = None
         self._home: Any = None
         self._last_setpoint_at: float | None = None
+        self._zi = 0.0  # ki int(e) of the acceleration-mode altitude hold [m/s^2]
+        self._zi_at: float | None = None
         self._setpoints_in_window: list[float] = []
         self._n = dict.fromkeys(AutopilotCounters.__dataclass_fields__, 0)
 
@@ -510,6 +517,29 @@ class AutopilotAdapter:
         """MAV_CMD_NAV_TAKEOFF (22) to ``alt_m`` above home."""
         raise NotImplementedError
 
+    def home_amsl_m(self) -> float | None:
+        """Home altitude AMSL [m] (HOME_POSITION, else the local origin's), if known."""
+        if self._home is not None:
+            return self._home.altitude * 1e-3
+        origin = self.local_origin()
+        return None if origin is None else origin.alt_m
+
+    def takeoff_to_team_altitude(self, h_m: float, timeout_s: float = 3.0) -> CommandResult:
+        """Take off to ``h_m`` above the *team frame's* origin (``-z`` in the team frame): the
+        altitude the companion then holds and waits for, in one frame. Home may sit higher or
+        lower than the team origin (uneven ground, a GPS altitude offset): the height above
+        home is then h_m + team origin AMSL - home AMSL."""
+        home = self.home_amsl_m()
+        if home is None:
+            return self.takeoff(h_m, timeout_s=timeout_s)
+        rel = h_m + self.team_origin.alt_m - home
+        if rel < 1.0:
+            raise ValueError(
+                f"take-off target {h_m:.1f} m in the team frame is {rel:.1f} m above home "
+                f"(home {home:.1f} m AMSL, team origin {self.team_origin.alt_m:.1f} m)"
+            )
+        return self.takeoff(rel, timeout_s=timeout_s)
+
     # -- setpoints --------------------------------------------------------------------------
     def _send_target(self, time_boot_ms: int, mask: int, vel: np.ndarray, acc: np.ndarray) -> None:
         target = self._require_target()
@@ -567,8 +597,24 @@ class AutopilotAdapter:
         acc = _finite3("accel_ned_m_s2", accel_ned_m_s2)
         if z_hold_ned_m is not None:
             z = self._z_now()
-            acc[2] = 0.0 if z is None else self.z_hold.accel(z[0], z[1], z_hold_ned_m)
+            if z is None:
+                acc[2] = 0.0
+            else:
+                zi = self._z_integral(z_hold_ned_m - z[0])
+                acc[2] = self.z_hold.accel(z[0], z[1], z_hold_ned_m, zi)
         self._send_target(time_boot_ms, MASK_ACCEL, np.zeros(3), acc)
+
+    def _z_integral(self, err_m: float) -> float:
+        """The altitude hold's integral term, advanced to now (restarts after a 1 s pause)."""
+        now = self.clock()
+        zh = self.z_hold
+        if self._zi_at is None or not 0.0 <= now - self._zi_at <= 1.0:
+            self._zi = 0.0
+        else:
+            self._zi += zh.ki_accel * err_m * (now - self._zi_at)
+            self._zi = float(np.clip(self._zi, -zh.max_integral_m_s2, zh.max_integral_m_s2))
+        self._zi_at = now
+        return self._zi
 
     def send_velocity_accel_setpoint(
         self,

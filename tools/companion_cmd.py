@@ -30,6 +30,19 @@ def default_peers_url(index: int, base: int = TEAM_BASE_PORT) -> str:
     return f"udpout:127.0.0.1:{base + index}"
 
 
+def _early_status(path: str, vehicle: int) -> None:
+    """The status file before the runtime exists (phase "connecting", not ready)."""
+    import json
+    import os
+
+    try:
+        with open(path + ".tmp", "w", encoding="utf-8") as fh:
+            json.dump({"vehicle": vehicle, "pid": os.getpid(), "phase": "connecting"}, fh)
+        os.replace(path + ".tmp", path)
+    except OSError:
+        pass  # the runtime writes it again (and reports a bad path) soon
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation companion", description=__doc__.split("\n\n")[0])
     p.add_argument("config", help="scenario TOML")
@@ -60,6 +73,12 @@ def _parser() -> argparse.ArgumentParser:
         default=-5,
         help="raise the process priority to this nice value where permitted (0 = leave it)",
     )
+    p.add_argument(
+        "--timesync-hz",
+        type=float,
+        default=2.0,
+        help="TIMESYNC requests to the autopilot per second (0 = none: fit the stamps only)",
+    )
     p.add_argument("--log-level", default="WARNING")
     return p
 
@@ -70,6 +89,13 @@ def main(argv: list[str] | None = None) -> int:
         level=getattr(logging, args.log_level.upper(), logging.WARNING),
         format="%(asctime)s companion %(name)s %(levelname)s %(message)s",
     )
+    # first of all (before the imports and the off-line set design, seconds of CPU on a
+    # loaded machine): the raised priority, and a status file saying the process is up
+    from companion.keepalive import raise_priority
+
+    priority = raise_priority(args.nice)
+    if args.status and not args.check:
+        _early_status(args.status, args.vehicle)
     from companion.config import ConfigError, load_scenario
     from companion.runtime import (
         ExitCode,
@@ -139,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                 run_up_s=args.run_up,
                 start_file=args.start_file,
                 status_path=args.status,
+                timesync_hz=args.timesync_hz,
             ),
             autopilot_url=ap_url,
             peers_url=args.peers or default_peers_url(index),
@@ -149,9 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConnectionError_, SigningKeyError, OSError) as e:
         print(f"formation companion: {e}", file=sys.stderr)
         return ExitCode.BAD_ARGS
-    from companion.keepalive import raise_priority
-
-    rt.priority = raise_priority(args.nice)
+    rt.priority = priority
     rt.install_signal_handlers()
     code = rt.run()
     if rt.stats.exit_reason:
