@@ -178,11 +178,27 @@ def test_setpoint_stream_holds_with_the_machine_loaded(flight, load):
     assert st["bad_state_steps"] == 0
 
 
+_OBSTACLES = """
+[[obstacles]]
+name = "west"
+min = [15.0, -48.0]
+max = [25.0, -40.0]
+
+[[obstacles]]
+name = "east"
+min = [15.0, -22.0]
+max = [25.0, -16.0]
+
+"""
+
+
 def _slow_config(tmp: Path) -> Path:
-    """launch_three with a solver that takes longer than the period: horizon 60, limit 0.6 s."""
+    """launch_three with a solver slower than the period: two obstacles beside vehicle 1's way
+    (binaries even for a team of one), horizon 60, limit 0.6 s: each solve takes 3-4 periods."""
     text = CONFIG.read_text()
     text = re.sub(r"(?m)^horizon = \d+", "horizon = 60", text)
     text = re.sub(r"(?m)^time_limit_s = [0-9.]+.*$", "time_limit_s = 0.6", text)
+    text = text.replace("[team_frame]", _OBSTACLES + "[team_frame]")
     p = tmp / "slow.toml"
     p.write_text(text)
     return p
@@ -221,7 +237,10 @@ def test_autopilot_clock_5_percent_off_gives_no_bad_state(flight, rate, timesync
         for r in read_tlog(f.tlog, types=["DEBUG_FLOAT_ARRAY"])
         if r.msg.data[38] >= 0
     ]
-    assert len(ages) > 80 and max(ages) < 0.25, max(ages)
+    # the product's bound (max_state_age_s), and typically one lead (0.16 s) plus a sample
+    assert len(ages) > 80 and max(ages) < 0.5 and np.median(ages) < 0.2, np.percentile(
+        ages, [50, 100]
+    )
 
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
