@@ -243,7 +243,7 @@ def test_signal_mid_flight_brakes_and_leaves_a_whole_tlog(team_factory, sig):
     # the stop was commanded: velocity-zero setpoints (mask 3527) at the end, none after
     sps = _setpoints(team.tlog(1), 1)
     assert sps[-1].msg.type_mask == 3527
-    assert any(r.msg.type_mask == 3135 for r in sps)
+    assert any(r.msg.type_mask == 3079 for r in sps)  # PX4's default: velocity + feed-forward
     # and the emulated vehicle brakes to a stop under the stack's hold mode
     time.sleep(2.0)
     _, v = team.world.state(1)
