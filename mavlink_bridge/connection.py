@@ -94,6 +94,18 @@ class _TlogSink(Protocol):
     def write_frame(self, frame: bytes) -> None: ...
 
 
+class _TxTap:
+    """Stands in for pymavlink's output file: records each frame in the tlog, then writes it."""
+
+    def __init__(self, link: Link, conn: Any) -> None:
+        self._link = link
+        self._conn = conn
+
+    def write(self, buf: bytes) -> Any:
+        self._link._record_tx(buf)  # noqa: SLF001
+        return self._conn.write(buf)
+
+
 class Link:
     """A MAVLink 2 connection: send, bounded typed receive, counters, both-direction tlog hook.
 
@@ -130,6 +142,8 @@ class Link:
         self.reject_bad_signature_always = True
         self.lock = threading.RLock()  # one frame at a time on the wire (and in the tlog)
         conn.mav.set_send_callback(self._on_sent)
+        if not self._is_file:
+            conn.mav.file = _TxTap(self, conn)
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -162,9 +176,14 @@ class Link:
         self._tlog = writer
 
     def _on_sent(self, msg: Any, *args: Any, **kwargs: Any) -> None:
-        self._tx += 1
+        self._tx += 1  # its tlog record was written just before it went out (_TxTap)
+
+    def _record_tx(self, frame: bytes) -> None:
+        # recorded (and stamped) before the frame goes out: a process preempted between the
+        # write and the record would otherwise stamp it late (a peer could read it "before" it
+        # was sent)
         if self._tlog is not None:
-            self._tlog.write_frame(bytes(msg.get_msgbuf()))
+            self._tlog.write_frame(bytes(frame))
 
     # -- send / receive ---------------------------------------------------------------------
     def send(self, msg: Any) -> None:
