@@ -60,6 +60,21 @@ def walk_tlog(path: Path) -> tuple[int, int]:
     return n, i
 
 
+def _raised(target):
+    """Run ``target`` in a thread at the companions' raised priority (nice -5) where permitted:
+    the emulated autopilot and radio stand for hardware with processors of their own, so on a
+    loaded test machine they must not fall behind the companions they serve."""
+
+    def run(*args, **kwargs):
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -5)
+        except (OSError, AttributeError):
+            pass
+        return target(*args, **kwargs)
+
+    return run
+
+
 class Team:
     """SITL world + radio hub (threads) + companion processes."""
 
@@ -96,9 +111,11 @@ class Team:
         self.stop = threading.Event()
         self.threads = [
             threading.Thread(
-                target=self.world.run, kwargs={"speedup": SPEEDUP, "stop": self.stop}, daemon=True
+                target=_raised(self.world.run),
+                kwargs={"speedup": SPEEDUP, "stop": self.stop},
+                daemon=True,
             ),
-            threading.Thread(target=self.hub.run, daemon=True),
+            threading.Thread(target=_raised(self.hub.run), daemon=True),
         ]
         for t in self.threads:
             t.start()
@@ -366,7 +383,10 @@ def _inject_datagrams(port: int, key_bad: bytes, origin, count: int = 20) -> dic
 def test_garbled_forged_unsigned_packets_are_dropped_and_counted(team_factory, tmp_path):
     key = tmp_path / "team.key"
     generate_key_file(key)
-    team = team_factory([1, 2], key=key, duration_s=6.0)
+    # long enough that the injection (1 s and more of the test process's time) falls inside the
+    # flight on a loaded machine too (6 s at speed-up 2 were over before it on one)
+    duration = 12.0
+    team = team_factory([1, 2], key=key, duration_s=duration)
     team.start()
     from companion.runtime import team_origin_of
 
@@ -389,7 +409,7 @@ def test_garbled_forged_unsigned_packets_are_dropped_and_counted(team_factory, t
     ]
     assert not far  # the injected states (400 m north) never got past the link
     # the loop kept its period through it all
-    assert team.steps(2) >= int(6.0 / 0.2) - 2
+    assert team.steps(2) >= int(duration / 0.2) - 2
 
 
 def _separations(team: Team, t0: float) -> float:
