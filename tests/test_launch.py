@@ -21,6 +21,7 @@ from mavlink_bridge.tlog import read_tlog
 
 REPO = Path(__file__).resolve().parents[1]
 THREE = REPO / "configs" / "launch_three.toml"
+LAUNCH_SPEEDUP = 1.0
 
 
 @pytest.fixture(scope="module")
@@ -28,10 +29,13 @@ def launched(tmp_path_factory):
     from tools.launch import launch
 
     out = tmp_path_factory.mktemp("launch")
+    # real time: the companions' guarantees (a step per period, the solver within its limit)
+    # are for real time; at speed-up 2 the period and the solver limit halve, and what passes
+    # depends on how fast and idle the machine is (19 missed steps at load 8 on 2 cores)
     res = launch(
         THREE,
         out,
-        speedup=2.0,
+        speedup=LAUNCH_SPEEDUP,
         duration_s=10.0,
         base_port=free_port_range(3),
         team_port=free_port_range(3),
@@ -91,7 +95,8 @@ def test_replay_rerun_reproduces_the_recorded_setpoints(launched):
     for vid in (1, 2, 3):
         r = subprocess.run(
             [sys.executable, "-m", "tools.cli", "replay",
-             str(launched.out / f"vehicle_{vid}.tlog"), "--rerun"],
+             str(launched.out / f"vehicle_{vid}.tlog"), "--rerun",
+             "--speedup", str(LAUNCH_SPEEDUP)],
             cwd=REPO, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr
@@ -108,7 +113,7 @@ def test_replay_rerun_detects_a_different_scheme(launched, tmp_path):
     (tmp_path / "other.toml").write_text(src.replace("w_input = 0.1", "w_input = 3.0"))
     r = subprocess.run(
         [sys.executable, "-m", "tools.cli", "replay", str(launched.out / "vehicle_1.tlog"),
-         "--rerun", "--config", str(tmp_path / "other.toml"), "--speedup", "2"],
+         "--rerun", "--config", str(tmp_path / "other.toml"), "--speedup", str(LAUNCH_SPEEDUP)],
         cwd=REPO, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert r.returncode == 1, r.stdout + r.stderr
