@@ -286,12 +286,16 @@ def test_state_in_team_frame_and_bad_state_ignored(pair):
     # the autopilot's origin is ~51 m north, ~38 m east and 2 m above the team origin
     expected = TEAM.offset_of(AP_ORIGIN) + np.array([1.0, 2.0, -3.0])
     np.testing.assert_allclose(st.pos_ned_m, expected, atol=0.01)
-    ap.lpn = (math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
-    time.sleep(0.15)
-    adapter.pump(0.1)
-    ap.lpn = (1e7, 0.0, 0.0, 0.0, 0.0, 0.0)
-    time.sleep(0.15)
-    adapter.pump(0.1)
+    # the double sends every few ms; on a loaded machine its thread may not run for a while:
+    # wait for the bad samples themselves (bounded), not for a fixed time
+    for bad, want in (
+        ((math.nan, 0.0, 0.0, 0.0, 0.0, 0.0), 1),
+        ((1e7, 0.0, 0.0, 0.0, 0.0, 0.0), 2),
+    ):
+        ap.lpn = bad
+        end = time.monotonic() + 10.0
+        while adapter.counters().state_invalid < want and time.monotonic() < end:
+            adapter.pump(0.05)
     assert adapter.counters().state_invalid >= 2
     np.testing.assert_allclose(adapter.state().local_pos_ned_m, [1.0, 2.0, -3.0], atol=1e-6)
 
