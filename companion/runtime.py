@@ -9,23 +9,16 @@ broadcasts it (UTM_GLOBAL_POSITION every period, HEARTBEAT at 1 Hz; sysid = vehi
 3135, with its own altitude hold for planar plans): the team plans from one instant's states, as
 the scheme assumes (:class:`RuntimeOptions`, ``lead_s``).
 
-Time is injected (:class:`Clock`): :class:`MonotonicClock` on hardware, :class:`ScaledClock` for a
-SITL run faster than real time, :class:`ManualClock` for a re-run from a tlog. ``now()`` is the
-team time base [s, UTC-like], shared by all companions of a launch.
-
-The per-step computation (message intake, own state, peer list, scheme step, setpoint) lives in
-:class:`StepCore`; the live loop (:class:`CompanionRuntime`) and the re-run from a tlog
-(:func:`rerun_tlog`) call the same code, the message source being a live link or a tlog-backed
-link (STYLE section 1).
-
-Every step is recorded in the tlog as a DEBUG_FLOAT_ARRAY named ``fstep`` (never sent on a link):
-see :data:`STEP_FIELDS` for its layout. ``formation report``/``launch`` read mode and solve time
-from it.
+Time is injected (:class:`companion.clock.Clock`); the autopilot's boot clock is tracked by
+:class:`companion.clock.BootClock` (rate and offset, TIMESYNC where the stack answers it). The
+per-step computation lives in :class:`companion.step.StepCore`, shared with the re-run from a
+tlog; the setpoint stream is kept alive by :class:`companion.keepalive.SetpointKeeper`, a
+sender thread with its own deadline, whatever the solver or the reads are doing.
 """
 
 from __future__ import annotations
 
-import enum
+import dataclasses
 import json
 import logging
 import math
@@ -33,32 +26,46 @@ import os
 import select
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from companion.check import CheckReport, check_autopilot
+from companion.clock import Clock, ManualClock, MonotonicClock, ScaledClock, quantize_time
 from companion.config import Scenario
-from companion.local_problem import LocalProblemCache
-from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
-from companion.sets import SetsDesign, design_sets
-from mavlink_bridge.autopilot import (
-    AutopilotAdapter,
-    AutopilotError,
-    StateUnavailable,
-    make_adapter,
+from companion.keepalive import (
+    BRAKE,
+    VELACCEL,
+    VELOCITY,
+    CommandPlan,
+    KeeperParams,
+    SetpointKeeper,
+    keeper_gap_s,
 )
+from companion.runtime_options import (
+    ExitCode,
+    Phase,
+    RuntimeOptions,
+    setpoint_mode_for,
+)
+from companion.scheme import Mode, StepResult
+from companion.sets import SetsDesign
+from companion.step import (
+    REASONS,
+    STEP_FIELDS,
+    STEP_NAME,
+    StepCore,
+    StepRecord,
+    decode_step_record,
+    team_origin_of,
+)
+from mavlink_bridge.autopilot import AutopilotError, StateUnavailable, make_adapter
 from mavlink_bridge.connection import Link, mavlink, open_connection
-from mavlink_bridge.geo import GeoOrigin
-from mavlink_bridge.peers import (
-    COMPANION_COMPID,
-    VELOCITY_RESOLUTION_M_S,
-    PeerTable,
-    encode_companion_heartbeat,
-    encode_utm_global_position,
-)
+from mavlink_bridge.peers import encode_companion_heartbeat, encode_utm_global_position
 from mavlink_bridge.tlog import TlogWriter
 
 __all__ = [
@@ -79,39 +86,11 @@ __all__ = [
     "STEP_NAME",
     "STEP_FIELDS",
     "REASONS",
+    "team_origin_of",
+    "open_runtime",
 ]
 
 log = logging.getLogger(__name__)
-
-STEP_NAME = b"fstep"
-REASONS = tuple(StepReason)
-# layout of the DEBUG_FLOAT_ARRAY "fstep" data (float32); time_usec = the step's now [us]
-STEP_FIELDS = {
-    "t_s": 0,  # scheme time k * Ts [s]
-    "mode": 1,  # logic state 0/1
-    "reason": 2,  # index into REASONS
-    "solve_ms": 3,
-    "u": 4,  # 4..6 commanded acceleration (n_axes used, NED) [m/s^2]
-    "pos": 7,  # 7..9 own position used (team frame, n_axes used) [m]
-    "vel": 10,  # 10..12 own velocity used [m/s]
-    "next_pos": 13,  # 13..15
-    "r_e": 16,  # 16..18 (nan when nominal)
-    "n_neighbours": 19,
-    "neighbours": 20,  # 20..27
-    "n_stale": 28,
-    "stale": 29,  # 29..36
-    "late_ms": 37,  # step start - scheduled start [ms, wall]
-    "state_age_s": 38,  # age of the own state used [s, clock]
-    "step": 39,  # k
-}
-_MAX_IDS = 8
-
-
-def quantize_time(t: float) -> float:
-    """Team time on the tlog's 4 us grid (the stamp's low 2 bits are the link id)."""
-    return (int(round(t * 1e6)) & ~3) / 1e6
-
-
 _HEAVY_MODULES = ("cvxpy", "matplotlib", "tqdm", "hypothesis", "pytest")
 
 
@@ -126,554 +105,28 @@ def _vm_rss_kb() -> int | None:
     return None
 
 
-# ---------------------------------------------------------------------------------------------
-# clocks
-# ---------------------------------------------------------------------------------------------
-class Clock(Protocol):
-    """Time source of the runtime: the team time base [s]."""
-
-    def now(self) -> float:
-        """Current team time [s]."""
-
-    def sleep_until(self, t: float) -> None:
-        """Block until ``now() >= t``."""
-
-    def wall_s(self, dt: float) -> float:
-        """Real seconds that ``dt`` clock seconds take (for bounded waits)."""
-
-
-class ScaledClock:
-    """``now = ref_utc + (monotonic - ref_mono) * speedup``.
-
-    All processes of a launch pass the same ``ref_mono``/``ref_utc`` (CLOCK_MONOTONIC is shared
-    by the processes of one machine), so they share one team time base.
-    """
-
-    def __init__(
-        self,
-        speedup: float = 1.0,
-        ref_mono: float | None = None,
-        ref_utc: float | None = None,
-        *,
-        monotonic: Callable[[], float] = time.monotonic,
-        sleep: Callable[[float], None] = time.sleep,
-    ) -> None:
-        if not speedup > 0 or not math.isfinite(speedup):
-            raise ValueError(f"speedup must be a finite number > 0, got {speedup}")
-        self.speedup = float(speedup)
-        self._mono = monotonic
-        self._sleep = sleep
-        self.ref_mono = monotonic() if ref_mono is None else float(ref_mono)
-        self.ref_utc = time.time() if ref_utc is None else float(ref_utc)
-
-    def now(self) -> float:
-        return self.ref_utc + (self._mono() - self.ref_mono) * self.speedup
-
-    def sleep_until(self, t: float) -> None:
-        while True:
-            rem = t - self.now()
-            if rem <= 0:
-                return
-            self._sleep(self.wall_s(rem))
-
-    def wall_s(self, dt: float) -> float:
-        return max(0.0, dt) / self.speedup
-
-
-class MonotonicClock(ScaledClock):
-    """Real time: UTC at start plus monotonic elapsed time (never jumps with NTP)."""
-
-    def __init__(self) -> None:
-        super().__init__(1.0)
-
-
-class ManualClock:
-    """A clock set by its user (tlog re-run, unit tests): ``sleep_until`` jumps."""
-
-    def __init__(self, t: float = 0.0) -> None:
-        self.t = float(t)
-
-    def now(self) -> float:
-        return self.t
-
-    def sleep_until(self, t: float) -> None:
-        self.t = max(self.t, float(t))
-
-    def wall_s(self, dt: float) -> float:
-        return 0.0
-
-
-# ---------------------------------------------------------------------------------------------
-# outcomes
-# ---------------------------------------------------------------------------------------------
-class ExitCode(enum.IntEnum):
-    """Process exit status of ``formation companion``."""
-
-    OK = 0  # flew the duration, or stopped by SIGINT/SIGTERM after commanding a stop
-    ERROR = 1
-    BAD_ARGS = 2
-    CHECK_FAILED = 3
-    LEFT_CONTROL_MODE = 4  # the autopilot (pilot, failsafe) left OFFBOARD/GUIDED: we stopped
-    AUTOPILOT_LOST = 5  # heartbeat lost and not back in control mode: we stopped
-    STARTUP_FAILED = 6
-
-
-class Phase(enum.Enum):
-    CONNECTING = "connecting"
-    TAKEOFF = "takeoff"
-    STAGING = "staging"  # in control mode, holding / run-up, waiting for t0
-    FLYING = "flying"
-    LINK_LOST = "link_lost"
-    STOPPING = "stopping"
-    DONE = "done"
-
-
-@dataclass(frozen=True)
-class RuntimeOptions:
-    """How one companion runs.
-
-    Attributes
-    ----------
-    vehicle_index : int
-        Row in ``scenario.vehicles``.
-    flavour : {"px4", "ardupilot"}
-    setpoint_mode : {"accel", "velaccel"}
-        Acceleration only (mask 3135), or the plan's next velocity with acceleration feed-forward
-        (mask 3079) for stacks that apply accelerations open loop.
-    duration_s : float or None
-        Scheme time to fly after t0, then stop (None: until a signal).
-    run_up_s : float
-        Before t0 the vehicle flies the straight line that reaches its configured initial
-        position at t0 with its configured initial velocity, starting this long before.
-    start_file : str or None
-        JSON ``{"t0_s": team time}`` written by the launcher once every vehicle is ready; without
-        it, t0 = ready + settle_s + run_up_s.
-    settle_s : float
-    status_path : str or None
-        JSON status written at each phase change and at exit.
-    startup_timeout_s : float
-        Bound on heartbeat / state / take-off waits [clock s].
-    heartbeat_lost_s : float
-        Autopilot silence after which the link counts as lost [clock s].
-    max_state_age_s : float
-        Own state older than this is not used (BAD_STATE step).
-    state_lpn_hz : float
-        Requested LOCAL_POSITION_NED rate.
-    stream_rates_hz : dict
-        Other SET_MESSAGE_INTERVAL requests at start-up (message name -> Hz).
-    stop_s : float
-        Velocity-zero setpoints streamed for this long when stopping [clock s].
-    lead_s : float or None
-        How long before its state time s_k = t0 + k Ts step k starts [clock s]. The step
-        predicts its own state to s_k with the model (1) and the command in force, broadcasts
-        it, waits up to ``peer_wait_s`` for the peers' states at s_k, solves, and sends its
-        command at s_k: every companion then plans from the team's states at one instant and
-        its command acts on the very state it was planned from, the information pattern of the
-        scheme (Section IV: node i knows x_t^i and its neighbours' x_t^j at t), as in
-        ``formation sim``. Planning from peers' states one period old (dead-reckoned at constant
-        velocity) made the paper scenario's first steps infeasible (issue 6). None: the peer
-        wait plus the solver time limit plus 30 ms, at most 0.9 Ts.
-    peer_wait_s : float or None
-        Longest wait for the peers' states of a step [clock s]; None: min(30 ms, Ts / 5).
-    """
-
-    vehicle_index: int
-    flavour: str = "px4"
-    setpoint_mode: str = "accel"
-    duration_s: float | None = None
-    run_up_s: float = 5.0
-    start_file: str | None = None
-    settle_s: float = 2.0
-    status_path: str | None = None
-    startup_timeout_s: float = 60.0
-    heartbeat_lost_s: float = 2.5
-    max_state_age_s: float = 0.5
-    state_lpn_hz: float = 50.0
-    stop_s: float = 1.0
-    # what else the companion asks for: a heartbeat it can rely on, and less of what it does
-    # not read (PX4's onboard link sends ATTITUDE at 100 Hz, GLOBAL_POSITION_INT at 50 Hz)
-    stream_rates_hz: dict = field(
-        default_factory=lambda: {"HEARTBEAT": 1.0, "ATTITUDE": 5.0, "GLOBAL_POSITION_INT": 5.0}
-    )
-    staging_kp: float = 1.0
-    staging_v_max_m_s: float = 2.0
-    ready_tolerance_m: float = 0.3
-    lead_s: float | None = None
-    peer_wait_s: float | None = None
-
-
-@dataclass(frozen=True)
-class StepRecord:
-    """A decoded ``fstep`` record."""
-
-    k: int
-    now_s: float
-    t_s: float
-    mode: int
-    reason: str
-    solve_ms: float
-    u: np.ndarray
-    pos_m: np.ndarray
-    vel_m_s: np.ndarray
-    next_pos_m: np.ndarray
-    r_e_m: np.ndarray
-    neighbours: tuple[int, ...]
-    stale: tuple[int, ...]
-    late_ms: float
-    state_age_s: float
-
-
-def decode_step_record(msg: Any, n_axes: int) -> StepRecord:
-    """DEBUG_FLOAT_ARRAY ``fstep`` -> :class:`StepRecord`."""
-    d = np.asarray(msg.data, dtype=float)
-    f = STEP_FIELDS
-    nn, ns = int(d[f["n_neighbours"]]), int(d[f["n_stale"]])
-    return StepRecord(
-        k=int(round(d[f["step"]])),
-        now_s=int(msg.time_usec) * 1e-6,
-        t_s=float(d[f["t_s"]]),
-        mode=int(d[f["mode"]]),
-        reason=REASONS[int(d[f["reason"]])].value,
-        solve_ms=float(d[f["solve_ms"]]),
-        u=d[f["u"] : f["u"] + n_axes].copy(),
-        pos_m=d[f["pos"] : f["pos"] + n_axes].copy(),
-        vel_m_s=d[f["vel"] : f["vel"] + n_axes].copy(),
-        next_pos_m=d[f["next_pos"] : f["next_pos"] + n_axes].copy(),
-        r_e_m=d[f["r_e"] : f["r_e"] + n_axes].copy(),
-        neighbours=tuple(int(v) for v in d[f["neighbours"] : f["neighbours"] + nn]),
-        stale=tuple(int(v) for v in d[f["stale"] : f["stale"] + ns]),
-        late_ms=float(d[f["late_ms"]]),
-        state_age_s=float(d[f["state_age_s"]]),
-    )
-
-
-def team_origin_of(scenario: Scenario) -> GeoOrigin:
-    tf = scenario.team_frame
-    return GeoOrigin(tf.lat_deg, tf.lon_deg, tf.alt_m)
-
-
-# ---------------------------------------------------------------------------------------------
-# the per-step core (shared by the live loop and the tlog re-run)
-# ---------------------------------------------------------------------------------------------
-class StepCore:
-    """Message intake and one control step for vehicle ``index`` (no sockets, no clock).
-
-    Parameters
-    ----------
-    scenario : Scenario
-    index : int
-        Row of the vehicle in ``scenario.vehicles``.
-    adapter : AutopilotAdapter
-        Holds the own state (its ``process`` is fed every message).
-    design : SetsDesign, optional
-    max_state_age_s : float
-        Own state older than this -> BAD_STATE step (NaN state to the scheme, which keeps or
-        starts its emergency stop).
-    xi_v_tolerance : float
-        Passed to the scheme (:class:`VehicleScheme`): measured velocities at most this
-        fraction outside Xi_v are scaled back onto it, so that sim, launch and replay treat
-        them alike.
-    """
-
-    def __init__(
-        self,
-        scenario: Scenario,
-        index: int,
-        adapter: AutopilotAdapter,
-        design: SetsDesign | None = None,
-        max_state_age_s: float = 0.5,
-        xi_v_tolerance: float = 0.02,
-    ) -> None:
-        self.scenario = scenario
-        self.index = index
-        self.vehicle = scenario.vehicles[index]
-        self.id = self.vehicle.id
-        self.n = scenario.model.dimensions
-        self.period_s = scenario.model.period_s
-        self.origin = team_origin_of(scenario)
-        self.adapter = adapter
-        self.design = design if design is not None else design_sets(scenario)
-        self.xi_v_tolerance = xi_v_tolerance
-        self.scheme = self._new_scheme()
-        self._projections_before = 0  # counted by schemes replaced in reset_plan
-        self.peers = PeerTable(scenario.rhc.peer_timeout_s, self.id, self.origin)
-        self.max_state_age_s = max_state_age_s
-        self.z_hold_ned_m = float(self.vehicle.position_m[2])
-        self.bad_state_steps = 0
-        self.consecutive_bad = 0
-        self._enc = mavlink.MAVLink(None, srcSystem=self.id, srcComponent=COMPANION_COMPID)
-        self._boot_clock: tuple[float | None, float, float] = (None, -math.inf, -math.inf)
-        self._clear_commands()
-
-    def _clear_commands(self) -> None:
-        # the command in force since _u_prev_at (a step's state time) and the one before it
-        self._u_prev = np.zeros(self.n)
-        self._u_prev_at = -math.inf
-        self._u_before = np.zeros(self.n)
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
-
-    def reset_plan(self) -> None:
-        """Forget the previous plan (warm start) and the emergency latch: after a link loss
-        nothing computed before it is reused."""
-        self._projections_before += self.scheme.velocity_projections
-        self.scheme = self._new_scheme(self.scheme.cache)
-        self._clear_commands()
-
-    def _new_scheme(self, cache: LocalProblemCache | None = None) -> VehicleScheme:
-        # peers' velocities arrive in UTM_GLOBAL_POSITION's cm/s steps (right-of-way rule)
-        return VehicleScheme(
-            self.scenario,
-            self.index,
-            design=self.design,
-            cache=cache,
-            xi_v_tolerance=self.xi_v_tolerance,
-            peer_velocity_resolution_m_s=VELOCITY_RESOLUTION_M_S,
-        )
-
-    def warm_up(self, t_ref_s: float) -> None:
-        """Build and solve P_i(t) once from the current state on a throw-away scheme that
-        shares the model cache, so that step 0 does not pay for building the HiGHS model."""
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return
-        n = self.n
-        x = np.concatenate([st.pos_ned_m[:n], st.vel_ned_m_s[:n]])
-        self._new_scheme(self.scheme.cache).step(0.0, x, self.peer_infos(t_ref_s))
-
-    def set_last_command(self, u: np.ndarray) -> None:
-        """The acceleration actually commanded at the last step (n,) (a re-run sets the
-        recorded one)."""
-        self._u_prev = np.asarray(u, dtype=float).reshape(self.n).copy()
-
-    def feed(self, msg: Any, now_s: float) -> None:
-        """One received message (autopilot or peer) at team time ``now_s``."""
-        self.adapter.process(msg)
-        if getattr(self.adapter, "_lpn", None) is msg:  # an own state the adapter accepted
-            self._track_boot_clock(int(msg.time_boot_ms) * 1e-3, now_s)
-        if msg.get_srcComponent() == COMPANION_COMPID and msg.get_srcSystem() != self.id:
-            self.peers.update(msg, now_s)
-
-    def _track_boot_clock(self, boot_s: float, rx_s: float) -> None:
-        """Team time of the autopilot's ``time_boot_ms``: the smallest receive delay seen
-        (a minimum that may creep up by 1 ms/s, for drift; reset by a reboot or a clock step).
-
-        A state read after it queued (the loop does not read while a step solves and waits for
-        its send time) is then dated when it was measured, not when it was read: dated by the
-        read, the prediction to the step's time fell short by the queueing time (12 ms, 1 cm at
-        the paper's speed, more than the paper scenario's first-steps margin)."""
-        d = rx_s - boot_s
-        off, boot_prev, rx_prev = self._boot_clock
-        if off is None or boot_s < boot_prev or d > off + 1.0:
-            off = d
-        else:
-            off = min(d, off + 1e-3 * max(0.0, rx_s - rx_prev))
-        self._boot_clock = (off, boot_s, rx_s)
-
-    def own_state(self) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """(pos (3,), vel (3,), age_s) in the team frame, or None if unavailable."""
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return None
-        return st.pos_ned_m, st.vel_ned_m_s, self.adapter.state_age_s()
-
-    @property
-    def velocity_projections(self) -> int:
-        """Measured velocities the scheme scaled back onto Xi_v, over this companion's life."""
-        return self._projections_before + self.scheme.velocity_projections
-
-    def peer_infos(self, now_s: float) -> list[PeerInfo]:
-        n = self.n
-        out = []
-        for p in self.peers.snapshot(now_s):
-            out.append(
-                PeerInfo(
-                    id=p.sysid,
-                    x=np.concatenate([p.pos_ned_m[:n], p.vel_ned_m_s[:n]]),
-                    emergency=p.emergency,
-                    r_e_pos_m=None if p.r_e_pos_ned_m is None else p.r_e_pos_ned_m[:n],
-                    stale=p.stale,
-                    age_s=p.age_s,
-                )
-            )
-        return out
-
-    def predict_own(self, t_ref_s: float) -> tuple[np.ndarray, float]:
-        """Own state (2 n,) at team time ``t_ref_s``, predicted from the last autopilot sample
-        with the model (1) and the commands in force: the previous step's command since that
-        step's state time, the one before it until then (a sample older than the last switch).
-
-        Returns ``(x, |dt|)``; x is NaN when there is no sample or it is older (or newer) than
-        ``max_state_age_s``. Pure in the fed messages and ``t_ref_s`` (a re-run reproduces it).
-        """
-        n = self.n
-        try:
-            st = self.adapter.state()
-        except StateUnavailable:
-            return np.full(2 * n, np.nan), math.inf
-        t = st.received_at_s
-        off = self._boot_clock[0]
-        if off is not None:  # when it was measured (see _track_boot_clock), never after the read
-            t = min(t, st.time_boot_ms * 1e-3 + off)
-        dt = t_ref_s - t
-        if not abs(dt) <= self.max_state_age_s:
-            return np.full(2 * n, np.nan), abs(dt)
-        p = np.array(st.pos_ned_m[:n], dtype=float)
-        v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        if t < self._u_prev_at < t_ref_s:  # the sample predates the last command's switch
-            h = self._u_prev_at - t
-            p, v = p + v * h + 0.5 * self._u_before * h * h, v + self._u_before * h
-            t = self._u_prev_at
-        h = t_ref_s - t
-        p, v = p + v * h + 0.5 * self._u_prev * h * h, v + self._u_prev * h
-        return np.concatenate([p, v]), abs(dt)
-
-    def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
-        """Scheme step ``k`` (scheme time k Ts, the formation reference r(k Ts)) for the own
-        state at team time ``t_ref_s``: the moment its command takes effect (the runtime sends
-        it then), so that the plan's x_0 is the state the command acts on.
-
-        Everything is brought to ``t_ref_s``: the own state by :meth:`predict_own`, the peers
-        dead-reckoned to it. Only ``t_ref_s`` and the receive stamps enter, so a re-run from
-        the tlog reproduces the step.
-
-        Returns
-        -------
-        (StepResult, x_used (2 n,) (NaN when the state was unusable), state_age_s)
-        """
-        x, age = self.predict_own(t_ref_s)
-        if np.all(np.isfinite(x)):
-            self.consecutive_bad = 0
-        else:
-            self.bad_state_steps += 1
-            self.consecutive_bad += 1
-        res = self.scheme.step(k * self.period_s, x, self.peer_infos(t_ref_s))
-        self._undo = (self._u_before, self._u_prev, self._u_prev_at)
-        if np.all(np.isfinite(res.u)):
-            self._u_before = self._u_prev
-            self._u_prev = np.asarray(res.u, dtype=float).copy()
-            self._u_prev_at = t_ref_s
-        return res, x, age
-
-    def discard_command(self) -> None:
-        """The last step's command was not sent: the one before stays in force."""
-        self._u_before, self._u_prev, self._u_prev_at = self._undo
-
-    def accel_ned(self, res: StepResult) -> np.ndarray:
-        """The step's acceleration as a 3-vector (afz set by the altitude hold for planar)."""
-        a = np.zeros(3)
-        a[: self.n] = res.u
-        return a
-
-    def record(
-        self, k: int, now_us: int, res: StepResult, x: np.ndarray, age: float, late_ms: float
-    ) -> Any:
-        """The ``fstep`` DEBUG_FLOAT_ARRAY of one step (packed, ready for the tlog)."""
-        n = self.n
-        d = [math.nan] * 58
-        f = STEP_FIELDS
-        d[f["t_s"]] = res.t_s
-        d[f["mode"]] = int(res.mode)
-        d[f["reason"]] = REASONS.index(res.reason)
-        d[f["solve_ms"]] = 1e3 * res.solve_time_s
-        for j in range(n):
-            d[f["u"] + j] = res.u[j]
-            d[f["pos"] + j] = x[j]
-            d[f["vel"] + j] = x[n + j]
-            d[f["next_pos"] + j] = res.next_pos_m[j]
-            if res.r_e_pos_m is not None:
-                d[f["r_e"] + j] = res.r_e_pos_m[j]
-        nb = res.neighbours[:_MAX_IDS]
-        d[f["n_neighbours"]] = len(nb)
-        for j, i in enumerate(nb):
-            d[f["neighbours"] + j] = i
-        sp = res.stale_peers[:_MAX_IDS]
-        d[f["n_stale"]] = len(sp)
-        for j, i in enumerate(sp):
-            d[f["stale"] + j] = i
-        d[f["late_ms"]] = late_ms
-        d[f["state_age_s"]] = age if math.isfinite(age) else -1.0
-        d[f["step"]] = k
-        msg = self._enc.debug_float_array_encode(now_us, STEP_NAME, k & 0xFFFF, d)
-        msg.pack(self._enc)
-        return msg
-
-
-# ---------------------------------------------------------------------------------------------
-# --check
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CheckReport:
-    """What ``formation companion --check`` found (no arming, no setpoints)."""
-
-    ok: bool
-    lines: tuple[str, ...]
-
-
-def check_autopilot(
-    ap: AutopilotAdapter, clock: Clock, timeout_s: float = 10.0, lpn_hz: float = 50.0
-) -> CheckReport:
-    """Heartbeat, mode, streams and frames of an autopilot, without arming.
-
-    Checks: an autopilot HEARTBEAT (compid 1) and its sysid, autopilot type and current mode;
-    SET_MESSAGE_INTERVAL accepted for LOCAL_POSITION_NED; LOCAL_POSITION_NED arriving (rate
-    measured); a local origin (GPS_GLOBAL_ORIGIN or HOME_POSITION); the team-frame position.
-    """
-    lines: list[str] = []
-    ok = True
-    try:
-        sysid, compid = ap.wait_heartbeat(timeout_s)
-    except AutopilotError as e:
-        return CheckReport(False, (f"FAIL heartbeat: {e}",))
-    hb = ap._hb  # noqa: SLF001 - the adapter keeps the last heartbeat
-    lines.append(
-        f"ok   heartbeat sysid={sysid} compid={compid} autopilot={hb.autopilot} "
-        f"type={hb.type} custom_mode={hb.custom_mode} armed={ap.armed()} "
-        f"in {ap.CONTROL_MODE_NAME}={ap.in_control_mode()}"
-    )
-    if sysid != ap.link.source_system:
-        lines.append(
-            f"WARN autopilot sysid {sysid} != companion sysid {ap.link.source_system} "
-            "(set MAV_SYS_ID / SYSID_THISMAV = vehicle id)"
-        )
-    res = ap.request_streams({"LOCAL_POSITION_NED": lpn_hz, "HEARTBEAT": 1.0})
-    for name, r in res.items():
-        good = not isinstance(r, Exception)
-        lines.append(f"{'ok  ' if good else 'WARN'} stream {name}: {r}")
-    have_origin = ap.request_origin(timeout_s=min(3.0, timeout_s))
-    lines.append(
-        ("ok   local origin " + str(ap.local_origin()))
-        if have_origin
-        else "FAIL no GPS_GLOBAL_ORIGIN / HOME_POSITION"
-    )
-    ok &= have_origin
-    n0 = ap.counters().state_ok
-    t0 = clock.now()
-    r0 = time.monotonic()
-    while clock.now() - t0 < 1.0 and time.monotonic() - r0 < 5.0:
-        ap.pump(0.05)
-    rate = (ap.counters().state_ok - n0) / max(clock.now() - t0, 1e-6)
-    good = rate >= 5.0
-    ok &= good
-    lines.append(
-        f"{'ok  ' if good else 'FAIL'} LOCAL_POSITION_NED (frame LOCAL_NED) at "
-        f"{rate:.1f} Hz; invalid {ap.counters().state_invalid}"
-    )
-    try:
-        st = ap.state()
-        lines.append(
-            f"ok   team-frame position NED {np.round(st.pos_ned_m, 2).tolist()} m, "
-            f"velocity {np.round(st.vel_ned_m_s, 2).tolist()} m/s"
-        )
-    except StateUnavailable as e:
-        ok = False
-        lines.append(f"FAIL state: {e}")
-    lines.append(
-        f"info setpoint timeout of this stack: {ap.SETPOINT_TIMEOUT_S} s; the companion "
-        "streams every control period and brakes on exit"
-    )
-    return CheckReport(ok, tuple(lines))
+class _LockedTlog:
+    """The tlog shared by the loop and the keep-alive thread: one record at a time."""
+
+    def __init__(self, writer: TlogWriter) -> None:
+        self.writer = writer
+        self._lock = threading.Lock()
+
+    def write_frame(self, frame: bytes) -> None:
+        with self._lock:
+            self.writer.write_frame(frame)
+
+    def write_msg(self, msg: Any) -> None:
+        with self._lock:
+            self.writer.write_msg(msg)
+
+    def flush(self) -> None:
+        with self._lock:
+            self.writer.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            self.writer.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -720,10 +173,11 @@ class CompanionRuntime:
         self.clock = clock
         self.ap_link = ap_link
         self.team_link = team_link
-        self.tlog = tlog
-        if tlog is not None:
-            ap_link.set_tlog(tlog)
-            team_link.set_tlog(tlog)
+        self.tlog = _LockedTlog(tlog) if tlog is not None else None
+        if self.tlog is not None:
+            ap_link.set_tlog(self.tlog)
+            team_link.set_tlog(self.tlog)
+        self.setpoint_mode = setpoint_mode_for(options.setpoint_mode, options.flavour)
         self.origin = team_origin_of(scenario)
         self._rx_t: float | None = None
         self.ap = make_adapter(options.flavour, ap_link, self.origin, clock=self._adapter_now)
@@ -757,6 +211,15 @@ class CompanionRuntime:
         self._fds = [f for f in (self._fd(ap_link), self._fd(team_link)) if f is not None]
         self._control_confirmed = False
         self.ready = False
+        kp = options.keeper or KeeperParams(
+            max_gap_s=keeper_gap_s(ts, self.ap.SETPOINT_TIMEOUT_S), row_grace_s=min(0.02, ts / 10)
+        )
+        self.keeper = SetpointKeeper(
+            self._send_plan_row, clock.now, clock.wall_s, kp, allowed=self._may_command
+        )
+        self._last_timesync = -math.inf
+        self._settled_since: float | None = None
+        self.priority: dict = {}
 
     # -- helpers ----------------------------------------------------------------------------
     def _adapter_now(self) -> float:
@@ -827,20 +290,72 @@ class CompanionRuntime:
                 self.clock.sleep_until(deadline)
 
     def _drain(self) -> None:
-        # the receive time of each message is frozen (4 us grid) for both its tlog stamp and
-        # what the adapter / peer table store, so that a re-run sees the very same times
-        try:
-            for link in (self.ap_link, self.team_link):
-                for _ in range(1000):
-                    self._rx_t = quantize_time(self.clock.now())
-                    m = link.recv(None, 0.0)
-                    if m is None:
-                        break
-                    self.core.feed(m, self._rx_t)
-        finally:
-            self._rx_t = None
+        """Read what both links have, one message of each in turn, for at most
+        ``drain_budget_s`` of real time (a flood cannot hold the loop).
+
+        The receive time of each message is frozen (4 us grid) for both its tlog stamp and
+        what the adapter / peer table store, so that a re-run sees the very same times. Each
+        read and its intake happen under the keep-alive's lock: the keeper never sends on a
+        message that is recorded but not yet taken in (a heartbeat showing another mode)."""
+        r_end = time.monotonic() + self.o.drain_budget_s
+        links = [self.ap_link, self.team_link]
+        while links:
+            for link in list(links):
+                with self.keeper.lock:
+                    try:
+                        self._rx_t = quantize_time(self.clock.now())
+                        m = link.recv(None, 0.0)
+                        if m is not None:
+                            self.core.feed(m, self._rx_t)
+                    finally:
+                        self._rx_t = None
+                if m is None:
+                    links.remove(link)
+            if time.monotonic() >= r_end:
+                break
         if self.stats.first_heartbeat_wall is None and self.ap._hb is not None:  # noqa: SLF001
             self.stats.first_heartbeat_wall = time.monotonic()
+        self._timesync()
+
+    def _timesync(self) -> None:
+        """A TIMESYNC request (tc1 = 0, ts1 = team time [ns]) every 1 / timesync_hz."""
+        hz = self.o.timesync_hz
+        now = self.clock.now()
+        if hz <= 0 or self.ap.target_system is None or now - self._last_timesync < 1.0 / hz:
+            return
+        self._last_timesync = now
+        try:
+            with self.ap_link.lock:
+                self.ap_link.mav.timesync_send(0, int(now * 1e9))
+        except (OSError, ValueError) as e:
+            log.debug("vehicle %d: TIMESYNC: %s", self.id, e)
+
+    def _may_command(self) -> bool:
+        """The keep-alive may send: not once the autopilot has shown it left control mode."""
+        return not self._control_confirmed or self.ap.in_control_mode()
+
+    def _send_plan_row(self, plan: CommandPlan, row: int) -> None:
+        """One setpoint of ``plan`` (called by the keeper, under its lock)."""
+        tb = self._time_boot_ms()
+        n = self.n
+        if plan.kind == BRAKE or row >= plan.rows:
+            self.ap.send_velocity_zero(tb)
+        else:
+            a3, v3 = np.zeros(3), np.zeros(3)
+            a3[:n] = plan.accel[row]
+            v3[:n] = plan.vel[row]
+            if plan.kind == VELOCITY:
+                self.ap.send_velocity_accel_setpoint(
+                    v3, np.zeros(3), tb, z_hold_ned_m=self.core.z_hold_ned_m
+                )
+            elif plan.kind == VELACCEL and np.all(np.isfinite(v3)):
+                self.ap.send_velocity_accel_setpoint(v3, a3, tb, z_hold_ned_m=self._zh())
+            else:
+                self.ap.send_accel_setpoint(a3, tb, z_hold_ned_m=self._zh())
+        self._mark_setpoint()
+
+    def _send_brake(self) -> None:
+        self.keeper.send_plan(CommandPlan.brake(self.clock.now(), self.period_s, self.n))
 
     def _time_boot_ms(self) -> int:
         return int(self.clock.now() * 1000) & 0xFFFFFFFF
@@ -850,10 +365,12 @@ class CompanionRuntime:
             self.stats.first_setpoint_wall = time.monotonic()
 
     def _send_velocity(self, vel_ned: np.ndarray) -> None:
-        self.ap.send_velocity_accel_setpoint(
-            vel_ned, np.zeros(3), self._time_boot_ms(), z_hold_ned_m=self.core.z_hold_ned_m
-        )
-        self._mark_setpoint()
+        """A staging velocity target, in force for two periods (then a brake)."""
+        n = self.n
+        # a hold-point P controller: good for a second period too if the next one is late
+        v = np.repeat(np.asarray(vel_ned, dtype=float)[:n].reshape(1, n), 2, axis=0)
+        plan = CommandPlan(self.clock.now(), self.period_s, VELOCITY, np.zeros((2, n)), v)
+        self.keeper.send_plan(plan)
 
     def _broadcast(self, now: float, x: np.ndarray | None = None) -> None:
         """UTM_GLOBAL_POSITION (+ HEARTBEAT at 1 Hz). With ``x`` (2 n,) the state at ``now``
@@ -921,6 +438,20 @@ class CompanionRuntime:
             },
             "first_setpoint_after_heartbeat_s": fs,
             "bad_state_steps": self.core.bad_state_steps,
+            "setpoint_mode": self.setpoint_mode,
+            "keepalive": {
+                "sends": self.keeper.sends,
+                "brakes": self.keeper.brakes,
+                "errors": self.keeper.errors,
+                "realtime": self.keeper.realtime,
+                "max_gap_s": self.keeper.p.max_gap_s,
+            },
+            "priority": self.priority,
+            "boot_clock": {
+                "rate": self.core.boot_clock.rate,
+                "timesync": self.core.boot_clock.using_timesync,
+                "resets": self.core.boot_clock.resets,
+            },
             "velocity_projections": self.core.velocity_projections,
             "heavy_modules": sorted(m for m in _HEAVY_MODULES if m in sys.modules),
             "vm_rss_kb": _vm_rss_kb(),
@@ -983,12 +514,28 @@ class CompanionRuntime:
                 ap.set_offboard_mode()  # GUIDED before arming: NAV_TAKEOFF needs it
                 self._wait_for(ap.in_control_mode, 5.0, "GUIDED in the HEARTBEAT")
             self._command_retry(ap.arm, "arm")
-            self._command_retry(lambda: ap.takeoff(alt_m), "take-off")
-            self._wait_for(
-                lambda: abs(self.core.own_state()[0][2] - self.core.z_hold_ned_m) < 0.5,
-                o.startup_timeout_s,
-                f"take-off to {alt_m:.1f} m",
-            )
+            # the take-off target and the wait band in one frame: the team frame's altitude
+            self._command_retry(lambda: ap.takeoff_to_team_altitude(alt_m), "take-off")
+            self._wait_for(self._takeoff_done, o.startup_timeout_s, f"take-off to {alt_m:.1f} m")
+
+    def _takeoff_done(self) -> bool:
+        """Within 0.5 m of the hold altitude (team frame), or the stack's take-off is over (no
+        climb for 2 s) within 3 m of it: a stack's own altitude hold may sit off by its own
+        error (0.2-0.9 m on PX4 SIH); the staging setpoints' altitude hold, in the team frame,
+        takes out the rest before the vehicle counts as ready."""
+        st = self.core.own_state()
+        if st is None:
+            return False
+        err = abs(float(st[0][2]) - self.core.z_hold_ned_m)
+        if err < 0.5:
+            return True
+        now = self.clock.now()
+        if err < 3.0 and abs(float(st[1][2])) < 0.2:
+            if self._settled_since is None:
+                self._settled_since = now
+            return now - self._settled_since >= 2.0
+        self._settled_since = None
+        return False
 
     def _command_retry(self, fn: Callable[[], Any], what: str, tries: int = 5) -> None:
         for i in range(tries):
@@ -1028,7 +575,7 @@ class CompanionRuntime:
         n = self.n
         ref, vref = self._staging_ref(now)
         if st is None:
-            self.ap.send_velocity_zero(self._time_boot_ms())
+            self._send_brake()
             return False
         pos, vel, _ = st
         err = ref - pos[:n]
@@ -1039,14 +586,18 @@ class CompanionRuntime:
         v3 = np.zeros(3)
         v3[:n] = cmd
         self._send_velocity(v3)
+        alt_ok = n == 3 or abs(float(pos[2]) - self.core.z_hold_ned_m) < self.o.ready_tolerance_m
         return bool(
-            np.max(np.abs(err)) < self.o.ready_tolerance_m and np.linalg.norm(vel[:n] - vref) < 0.2
+            np.max(np.abs(err)) < self.o.ready_tolerance_m
+            and np.linalg.norm(vel[:n] - vref) < 0.2
+            and alt_ok
         )
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> ExitCode:
         """Fly; returns the exit code (the tlog is flushed on every path)."""
         self.write_status()
+        self.keeper.start()
         try:
             return self._run()
         except _Stop as e:
@@ -1058,6 +609,7 @@ class CompanionRuntime:
             self.stats.exit_reason = f"start-up failed: {e}"
             return ExitCode.STARTUP_FAILED
         finally:
+            self.keeper.stop()
             self._set_phase(Phase.DONE, self.stats.exit_reason)
             self.write_status()
             if self.tlog is not None:
@@ -1066,6 +618,11 @@ class CompanionRuntime:
     def _run(self) -> ExitCode:
         o, ap = self.o, self.ap
         self.startup()
+        # the warm-up solve (building the HiGHS model can take a period or more) before any
+        # setpoint streams and before the mode switch: nothing waits on it here
+        t_w = quantize_time(self.clock.now())
+        self._note(f"warmup {round(t_w * 1e6)}")
+        self.core.warm_up(t_w)
         self._set_phase(Phase.STAGING)
         ts = self.period_s
         lead, wait = self.lead_s, self.peer_wait_s
@@ -1087,7 +644,7 @@ class CompanionRuntime:
                     self._resume_phase = self.phase
                     lost_since = now
                     self._set_phase(Phase.LINK_LOST, f"no autopilot heartbeat for {hb_age:.1f} s")
-                ap.send_velocity_zero(self._time_boot_ms())  # harmless if nobody listens
+                self._send_brake()  # harmless if nobody listens
                 next_t = now + ts
                 continue
             if self.phase is Phase.LINK_LOST:
@@ -1097,6 +654,7 @@ class CompanionRuntime:
                         f"{ap.CONTROL_MODE_NAME} (custom_mode "
                         f"{ap.custom_mode}): not commanding"
                     )
+                    self.keeper.disable()
                     log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
                     return ExitCode.AUTOPILOT_LOST
                 st = self.core.own_state()
@@ -1107,7 +665,7 @@ class CompanionRuntime:
                 ):
                     if ap.local_origin() is None:
                         ap.request_origin(timeout_s=1.0)
-                    ap.send_velocity_zero(self._time_boot_ms())
+                    self._send_brake()
                     next_t = now + ts
                     continue
                 self.core.reset_plan()
@@ -1122,6 +680,7 @@ class CompanionRuntime:
                     f"autopilot left {ap.CONTROL_MODE_NAME} (custom_mode {ap.custom_mode}, "
                     f"armed {ap.armed()}): companion stops commanding"
                 )
+                self.keeper.disable()
                 log.error("vehicle %d: %s", self.id, self.stats.exit_reason)
                 self._note(f"left {ap.CONTROL_MODE_NAME}: stop")
                 return ExitCode.LEFT_CONTROL_MODE
@@ -1143,9 +702,6 @@ class CompanionRuntime:
                     ready_since = ready_since if ready_since is not None else now
                     if not ready_printed:
                         ready_printed = True
-                        t_w = quantize_time(now)
-                        self._note(f"warmup {round(t_w * 1e6)}")
-                        self.core.warm_up(t_w)
                         self.write_status_ready()
                         if not o.start_file and self.t0 is None:
                             self.t0 = now + o.settle_s + o.run_up_s
@@ -1197,16 +753,23 @@ class CompanionRuntime:
                 self.core.discard_command()
                 next_t = self.clock.now()
                 continue
-            tb = self._time_boot_ms()
-            if o.setpoint_mode == "velaccel" and np.all(np.isfinite(x)):
-                vel = np.zeros(3)
-                vel[: self.n] = x[self.n :] + res.u * ts
-                ap.send_velocity_accel_setpoint(vel, accel, tb, z_hold_ned_m=self._zh())
-            else:
-                ap.send_accel_setpoint(accel, tb, z_hold_ned_m=self._zh())
             late_ms = 1e3 * self.clock.wall_s(late)
-            if self.tlog is not None:
-                self.tlog.write_msg(self.core.record(k, t_us, res, x, age, late_ms))
+            plan = self.core.plan_in_force
+            with self.keeper.lock:  # the setpoint and its step record, nothing between them
+                if not self._may_command():
+                    # a heartbeat read during the step's peer wait shows another mode (pilot,
+                    # failsafe): not one more setpoint; the loop's top stops commanding
+                    self.core.discard_command()
+                    next_t = self.clock.now()
+                    continue
+                if plan is None or not np.all(np.isfinite(accel)):
+                    self._send_brake()
+                elif self.setpoint_mode == "velaccel":
+                    self.keeper.send_plan(dataclasses.replace(plan, kind=VELACCEL))
+                else:
+                    self.keeper.send_plan(plan)
+                if self.tlog is not None:
+                    self.tlog.write_msg(self.core.record(k, t_us, res, x, age, late_ms))
             self.stats.late_ms.append(late_ms)
             self.stats.steps += 1
             k_last = k
@@ -1232,15 +795,17 @@ class CompanionRuntime:
         was = self.phase
         self._set_phase(Phase.STOPPING, self.stats.exit_reason)
         if was is Phase.LINK_LOST or not self._control_confirmed:
+            self.keeper.disable()
             return
         end = self.clock.now() + self.o.stop_s
         r_end = time.monotonic() + 3.0
         while self.clock.now() < end and time.monotonic() < r_end:
             try:
-                self.ap.send_velocity_zero(self._time_boot_ms())
+                self._send_brake()
             except (OSError, ValueError, AutopilotError):
                 break
             self.pump_until(self.clock.now() + min(self.period_s, 0.1), max_wall_s=0.2)
+        self.keeper.disable()  # the stack's hold mode from here: no more setpoints
         try:
             if self.ap.in_control_mode():
                 self.ap.hold(timeout_s=1.0)

@@ -30,6 +30,19 @@ def default_peers_url(index: int, base: int = TEAM_BASE_PORT) -> str:
     return f"udpout:127.0.0.1:{base + index}"
 
 
+def _early_status(path: str, vehicle: int) -> None:
+    """The status file before the runtime exists (phase "connecting", not ready)."""
+    import json
+    import os
+
+    try:
+        with open(path + ".tmp", "w", encoding="utf-8") as fh:
+            json.dump({"vehicle": vehicle, "pid": os.getpid(), "phase": "connecting"}, fh)
+        os.replace(path + ".tmp", path)
+    except OSError:
+        pass  # the runtime writes it again (and reports a bad path) soon
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation companion", description=__doc__.split("\n\n")[0])
     p.add_argument("config", help="scenario TOML")
@@ -47,7 +60,25 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--start-file", default=None, help="JSON {t0_s} written by the launcher")
     p.add_argument("--status", default=None, help="JSON status file")
     p.add_argument("--run-up", type=float, default=5.0, help="run-up before t0 [s]")
-    p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
+    p.add_argument(
+        "--setpoint",
+        choices=("auto", "accel", "velaccel"),
+        default="auto",
+        help="setpoint mode: acceleration only, or velocity + acceleration feed-forward; "
+        "auto = the stack's default (PX4 velaccel, ArduPilot accel; docs/DEPLOYMENT.md)",
+    )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=-5,
+        help="raise the process priority to this nice value where permitted (0 = leave it)",
+    )
+    p.add_argument(
+        "--timesync-hz",
+        type=float,
+        default=2.0,
+        help="TIMESYNC requests to the autopilot per second (0 = none: fit the stamps only)",
+    )
     p.add_argument("--gcs", default=None, help="forward the autopilot stream to udpout:HOST:PORT")
     p.add_argument("--log-level", default="WARNING")
     return p
@@ -59,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         level=getattr(logging, args.log_level.upper(), logging.WARNING),
         format="%(asctime)s companion %(name)s %(levelname)s %(message)s",
     )
+    # first of all (before the imports and the off-line set design, seconds of CPU on a
+    # loaded machine): the raised priority, and a status file saying the process is up
+    from companion.keepalive import raise_priority
+
+    priority = raise_priority(args.nice)
+    if args.status and not args.check:
+        _early_status(args.status, args.vehicle)
     from companion.config import ConfigError, load_scenario
     from companion.runtime import (
         ExitCode,
@@ -140,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 run_up_s=args.run_up,
                 start_file=args.start_file,
                 status_path=args.status,
+                timesync_hz=args.timesync_hz,
             ),
             autopilot_url=ap_url,
             peers_url=args.peers or default_peers_url(index),
@@ -152,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConnectionError_, SigningKeyError, OSError, GcsUrlError) as e:
         print(f"formation companion: {e}", file=sys.stderr)
         return ExitCode.BAD_ARGS
+    rt.priority = priority
     rt.install_signal_handlers()
     code = rt.run()
     if rt.stats.exit_reason:
