@@ -738,7 +738,8 @@ class CompanionRuntime:
             t_us = int(round(quantize_time(t_state) * 1e6))
             t_ref = t_us * 1e-6
             x_a, _ = self.core.predict_own(t_ref)
-            self._broadcast(t_ref, x_a)
+            # robust mode: the peers predict this vehicle from the nominal state it plans from
+            self._broadcast(t_ref, self.core.scheme.broadcast_state(x_a))
             if late < wait:
                 self.pump_until(sched + wait, until=lambda t=t_ref: self._peers_at(t))
             res, x, age = self.core.step(k, t_ref)

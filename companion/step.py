@@ -340,12 +340,16 @@ class StepCore:
             and plan.feasible
             and plan.inputs_self is not None
             and plan.states_self is not None
-            and np.allclose(plan.inputs_self[0], u[0], atol=1e-9)
+            and (
+                np.allclose(plan.inputs_self[0], u[0], atol=1e-9)
+                or res.next_state is not None  # robust: u = u_0 + the tube's correction
+            )
         ):
             acc = np.array(plan.inputs_self, dtype=float)
-            vel = np.array(plan.states_self[1:, n:], dtype=float)
+            # the plan's velocities (a belief model's further states are not sent)
+            vel = np.array(plan.states_self[1:, n : 2 * n], dtype=float)
             acc[0] = u[0]  # bit for bit what is sent
-            if np.all(np.isfinite(x)):
+            if np.all(np.isfinite(x)) and res.next_state is None:
                 vel[0] = x[n:] + u[0] * ts
         else:
             acc = u.copy()

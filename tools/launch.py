@@ -135,7 +135,7 @@ def launch(
     ready_timeout_s: float = 90.0,
     run_up_s: float = 5.0,
     settle_s: float = 1.0,
-    setpoint_mode: str = "accel",
+    setpoint_mode: str = "auto",
     extra_companion_args: dict[int, list[str]] | None = None,
     control_port: int | None = None,
     on_ready=None,

@@ -35,7 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--radio-loss", type=float, default=0.0)
     p.add_argument("--radio-delay", type=float, default=0.0, help="team-link latency [s]")
     p.add_argument("--key", default=None, help="team signing key file")
-    p.add_argument("--setpoint", choices=("accel", "velaccel"), default="accel")
+    p.add_argument(
+        "--setpoint",
+        choices=("auto", "accel", "velaccel"),
+        default="auto",
+        help="companions' setpoint mode; auto = the stack's default (PX4 velaccel, ArduPilot "
+        "accel; docs/DEPLOYMENT.md)",
+    )
     p.add_argument(
         "--ready-timeout", type=float, default=None, help="[s] (default 90, 180 with --fleet)"
     )
