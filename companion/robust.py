@@ -26,9 +26,9 @@ Tube (constraint tightening, after Mayne et al. 2005 and Richards & How 2004-200
 
         e+ = (A + B K_t) e + E d_k + G w_k + B K_t eps_k
 
-    with ``d_k`` the mismatch between the belief model and (1) on the nominal trajectory (zero
-    for the ideal plant), ``w`` the gust (an acceleration, ``|w| <= w_bar``) and ``eps`` the
-    estimation error of the filter (:mod:`companion.estimator`). From ``e_0 = 0`` the bounded
+    with ``d_k`` the mismatch between the belief model and the plan's model (zero when P_i(t)
+    plans with the belief itself, as the scheme does), ``w`` the gust and the model error
+    (Gaussian accelerations) and ``eps`` the estimation error of the filter (:mod:`companion.estimator`). From ``e_0 = 0`` the bounded
     terms add at most the sum of the absolute impulse responses times their bounds (the exact
     worst case), the Gaussian ones (gust, sensor noise through the filter) ``kappa`` standard
     deviations of their stationary effect, from the joint covariance of loop, filter and gust
