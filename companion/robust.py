@@ -13,39 +13,35 @@ Belief model (per axis, exact discretization)
     it is the double integrator (1) and every bound below is exactly zero.
 
 Tube (constraint tightening, after Mayne et al. 2005 and Richards & How 2004-2006)
-    P_i(t) keeps planning with the double integrator (1), but from its *nominal* state ``z``
-    (the previous plan's ``x_1``), not from the measurement. The vehicle is steered onto the
-    nominal trajectory by the ancillary law::
+    P_i(t) plans with the belief model from its *nominal* state ``z`` (the previous plan's
+    ``x_1``), not from the measurement. The vehicle is steered onto the nominal trajectory by
+    the ancillary law ``u_k = v_k + K_t (xi_hat_k - z_k)``: ``v_k`` the plan's input,
+    ``xi_hat`` the estimate (:mod:`companion.estimator`), ``K_t`` an LQR gain of the belief
+    model. The error ``e = xi - z`` obeys::
 
-        u_k = v_k + c z_v,k + K_t (xi_hat_k - zeta_k)
+        e+ = (A + B K_t) e + E d_k + G (w_k + m_k) + B K_t eps_k
 
-    ``v_k`` the plan's input, ``c z_v`` the drag feed-forward, ``zeta`` the belief state the
-    vehicle would have on the nominal trajectory (positions and velocities of ``z``, extra
-    states driven by the nominal commands), ``xi_hat`` the estimate (:mod:`companion.estimator`)
-    and ``K_t`` an LQR gain of the belief model. The error ``e = xi - zeta`` obeys::
-
-        e+ = (A + B K_t) e + E d_k + G w_k + B K_t eps_k
-
-    with ``d_k`` the mismatch between the belief model and the plan's model (zero when P_i(t)
-    plans with the belief itself, as the scheme does), ``w`` the gust and the model error
-    (Gaussian accelerations) and ``eps`` the estimation error of the filter (:mod:`companion.estimator`). From ``e_0 = 0`` the bounded
-    terms add at most the sum of the absolute impulse responses times their bounds (the exact
-    worst case), the Gaussian ones (gust, sensor noise through the filter) ``kappa`` standard
-    deviations of their stationary effect, from the joint covariance of loop, filter and gust
-    (:func:`stochastic_system`). P_i(t) is solved with its
-    constraints tightened by those bounds (positions for the zones and obstacles, velocities
-    for the boxes and Xi_v, inputs for the input box): whatever the disturbance within its
-    bounds, the real vehicle then satisfies the original constraints, and the shifted nominal
-    plan stays feasible at t + Ts because the nominal system is exactly (1).
+    with ``d_k`` the mismatch between the belief and the plan's model (zero when P_i(t) plans
+    with the belief, as the scheme does; :func:`design_tube` can also bound it for a plan on
+    the double integrator, to show how wide that tube is), ``w`` the gust and ``m`` the model
+    error (Gaussian accelerations) and ``eps`` the filter's estimation error. Bounded terms add
+    at most the sum of the absolute impulse responses times their bounds (:func:`impulse_bound`,
+    the exact worst case); Gaussian ones ``kappa`` standard deviations of their stationary
+    effect, from the joint covariance of loop, filter and disturbances
+    (:func:`stochastic_system`). P_i(t)'s constraints are tightened by those bounds (positions
+    for zones and obstacles, velocities for the boxes and (16c), inputs for the input box), so
+    the true vehicle meets the original constraints (each row with probability kappa sigma),
+    and the shifted nominal plan stays feasible at t + Ts because ``z`` follows the planning
+    model exactly.
 
 Robust Xi (replaces (6) and, through it, (16c)(16d))
-    The emergency stop runs on the real plant: ``u = -K (x_hat - r_e)`` acting on the belief
-    state's positions and velocities. Xi_R is the maximal robust positively invariant set of
-    ``e+ = (A - B K C) e - B K C eps + G w`` under (3)(8) (Gilbert-Tan on the tightened
-    constraint sequence ``y - sum_{j<k} |Y A_cl^j [G, B K C]| [w_bar, eps_bar]``). (16c)(16d)
-    become the box ``Xi_v,R``: the nominal speeds from which every true state the tube allows
-    (position within ``eps_bar`` of ``r_e``, extra states anywhere in their nominal range, speed
-    within the tube) lies in Xi_R.
+    The emergency stop runs on the real plant from the estimate:
+    ``u = -K (xi_hat - [r_e, 0, ...])``. Xi_R is the maximal robust positively invariant set of
+    ``e+ = (A - B K) e - B K eps + G (w + m)`` under (3)(8), by Gilbert-Tan on the sequence
+    tightened by kappa standard deviations of what the disturbances add by each step, started
+    from the filter's stationary error (:func:`robust_xi`, :func:`robust_invariant_set`).
+    (16c)(16d) become rows over the nominal velocity and further states
+    (:mod:`companion.robust_design`).
 
 Pure: arrays in, arrays out; no clocks.
 """

@@ -251,6 +251,7 @@ def test_plant_steps_like_the_old_sim_with_lag_and_gust():
 def test_run_team_flies_the_plant_it_is_given_and_maps_the_legacy_keys():
     import dataclasses
 
+    from companion.config import parse_scenario
     from companion.team import plant_params_from_scenario, run_team
     from tests.scenarios import build
 
@@ -260,7 +261,12 @@ def test_run_team_flies_the_plant_it_is_given_and_maps_the_legacy_keys():
         duration_s=3.0,
         rhc={"time_limit_s": 30.0},  # a limit that never binds: the solver is deterministic
     )
-    lagged = dataclasses.replace(s, model=dataclasses.replace(s.model, inner_loop_tau_s=0.3))
+    # the older [model] inner_loop_tau_s key fills the plant's lag (companion/config.py)
+    raw = {**s.raw, "model": {**s.raw["model"], "inner_loop_tau_s": 0.3}}
+    lagged = parse_scenario(raw, "<lagged>")
+    assert lagged.plant.tau_s == 0.3 and lagged.belief.tau_s == 0.3
+    # fly it with the paper's controller (it believes in the ideal plant), as run_team(s) does
+    lagged = dataclasses.replace(lagged, belief=s.belief)
     pp = plant_params_from_scenario(lagged)
     assert pp.tau_s == 0.3 and pp.wind_tau_s == 0.0 and pp.preset == "legacy-lag"
     a = run_team(lagged)

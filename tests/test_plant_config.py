@@ -5,7 +5,14 @@ import tomllib
 
 import pytest
 
-from companion.config import DEFAULT_CONFIG, FT, ConfigError, parse_scenario, plant_presets
+from companion.config import (
+    DEFAULT_CONFIG,
+    FT,
+    IDENTIFIED_BELIEFS,
+    ConfigError,
+    parse_scenario,
+    plant_presets,
+)
 
 
 def _doc() -> dict:
@@ -25,8 +32,14 @@ def test_presets_are_the_identified_stacks():
     d["plant"] = {"preset": "px4-sih-accel"}
     s = parse_scenario(d, "x.toml")
     assert s.plant.delay_s > 0 and s.plant.drag_per_s > 0
-    # belief "same": the controller plans with the preset's delay and drag
-    assert s.belief.delay_s == s.plant.delay_s and s.belief.drag_per_s == s.plant.drag_per_s
+    # belief "same" of a stack preset: its identified flight behaviour (companion/identify.py)
+    ident = IDENTIFIED_BELIEFS["px4-sih-accel"]
+    assert s.belief.delay_s == ident["delay_s"] and s.belief.drag_per_s == ident["drag_per_s"]
+    assert s.belief.model_error_m_s2 == ident["model_error_m_s2"] > 0
+    # a plant whose dynamics are overridden is believed as given (no identification for it)
+    d["plant"] = {"preset": "px4-sih-accel", "delay_s": 0.2}
+    s = parse_scenario(d, "x.toml")
+    assert s.belief.delay_s == 0.2 and s.belief.drag_per_s == s.plant.drag_per_s
 
 
 def test_overrides_are_in_the_files_units_and_the_older_keys_still_work():

@@ -135,7 +135,7 @@ def launch(
     ready_timeout_s: float = 90.0,
     run_up_s: float = 5.0,
     settle_s: float = 1.0,
-    setpoint_mode: str = "auto",
+    setpoint_mode: str | None = None,
     extra_companion_args: dict[int, list[str]] | None = None,
     control_port: int | None = None,
     on_ready=None,
@@ -174,6 +174,9 @@ def launch(
         Start the SITL vehicles in the air at their configured state (no arm/take-off).
     on_ready : callable(dict), optional
         Called once flying with ``{"procs": {id: Popen}, "t0_s", "clock_ref", ...}`` (tests).
+    setpoint_mode : str, optional
+        Companions' ``--setpoint``: default "accel" on the emulator (as ``formation sim``), "auto"
+        (the stack's default, docs/DEPLOYMENT.md) with a fleet.
     fleet : path or tools.fleet.Fleet, optional
         Fly these autopilots instead of starting the emulator (``flavour``, ``base_port``,
         ``tau_s`` and ``airborne`` are then unused; ``speedup`` must be 1). Each is checked
@@ -285,7 +288,9 @@ def launch(
                 "--run-up",
                 str(run_up_s),
                 "--setpoint",
-                setpoint_mode,
+                # an emulator launch flies acceleration setpoints as formation sim does (the
+                # paper launch matches sim); a fleet gets each stack's default (PX4 velaccel)
+                setpoint_mode or ("auto" if fleet is not None else "accel"),
                 "--log-level",
                 "INFO",
             ]

@@ -38,9 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--setpoint",
         choices=("auto", "accel", "velaccel"),
-        default="auto",
+        default=None,
         help="companions' setpoint mode; auto = the stack's default (PX4 velaccel, ArduPilot "
-        "accel; docs/DEPLOYMENT.md)",
+        "accel; docs/DEPLOYMENT.md); default accel on the emulator (as formation sim), auto "
+        "with --fleet",
     )
     p.add_argument(
         "--ready-timeout", type=float, default=None, help="[s] (default 90, 180 with --fleet)"
