@@ -398,10 +398,13 @@ def _spawn_sitl(cfg, scenario, out, flavour, speedup, base, tau_s, airborne) -> 
     raw_plant = scenario.raw.get("plant") if isinstance(scenario.raw, dict) else None
     if tau_s is not None:
         cmd += ["--tau", str(tau_s)]
-    elif scenario.plant.preset == "ideal" and scenario.plant.tau_s > 0:
-        cmd += ["--tau", str(scenario.plant.tau_s)]  # older files: [model] inner_loop_tau_s
-    elif isinstance(raw_plant, dict):
+    elif isinstance(raw_plant, dict) and scenario.plant.preset != "ideal":
         cmd += ["--plant", scenario.plant.preset]
+    elif isinstance(raw_plant, dict) or scenario.plant.tau_s > 0:
+        # the ideal plant (or an older file's lag) as the emulator's first-order-lag model:
+        # its run-up and take-off are what the paper launch was measured on (--plant ideal
+        # has an unlimited lean cap there, and the paper launch then missed its formation)
+        cmd += ["--tau", str(scenario.plant.tau_s)]
     return _spawn(cmd + (["--airborne"] if airborne else []), out / "sitl.log")
 
 
