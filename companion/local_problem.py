@@ -208,7 +208,8 @@ class LocalProblemParams:
         Nominal boxes (2), per axis.
     v_emergency_m_s, a_emergency_m_s2 : float
         Emergency boxes (3); ``v_emergency`` is the speed box of the relaxation (V-A).
-    xi_v_H, xi_v_h : ndarray, shapes (r, n_axes), (r,)
+    xi_v_H, xi_v_h : ndarray, shapes (r, n_axes) (or (r, nx - n_axes) over velocities and
+        further states), (r,)
         Xi_v = {v : H v <= h}, rows (16c)(16d).
     xi_v_plan_margin : float
         Planned speeds (k >= 1) satisfy ``H v <= (1 - margin) h``; the measured speed (k = 0)
@@ -293,6 +294,9 @@ class LocalProblemParams:
     neighbour_obstacle_tolerance_m: float = 0.0  # neighbours' obstacle rows relaxed by this
     reduced_lp: bool = True  # HiGHS sees only the free columns and live rows of each instance
     reduced_lp_memory: bool = True  # its root LP starts from the previous instance's basis
+    # Xi_v rows are symmetric, -h <= H v <= h: one ranged LP row per pair (the robust design's
+    # (16c) rows come in +/- pairs; half the rows of writing both)
+    xi_v_symmetric: bool = False
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
@@ -707,7 +711,8 @@ class _Structure:
         # (16c)(16d) Xi_v: H v_k <= h, k = 0..N. A box Xi_v (every row of H on one axis, the
         # per-axis design of sets.py) is column bounds instead: a third fewer LP rows.
         H = p.xi_v_H
-        self.xi_box = _xi_box(H, p.xi_v_h) if H.shape[1] == n else None
+        Hb, hb = (np.vstack([H, -H]), np.tile(p.xi_v_h, 2)) if p.xi_v_symmetric else (H, p.xi_v_h)
+        self.xi_box = _xi_box(Hb, hb) if H.shape[1] == n else None
         n_xi_rows = 0 if self.xi_box is not None else H.shape[0]
         self.R_xi = new_rows((nv, N + 1, n_xi_rows))
         for v in range(nv):
@@ -834,7 +839,12 @@ _XI_CACHE: dict[tuple, np.ndarray] = {}
 
 def _xi_extents(params: LocalProblemParams) -> np.ndarray:
     """Largest ``|v_a|`` over Xi_v per axis (n,), by LP, cached by (H, h)."""
-    key = (params.xi_v_H.tobytes(), params.xi_v_h.tobytes())
+    key = (
+        params.xi_v_H.tobytes(),
+        params.xi_v_h.tobytes(),
+        params.xi_v_H.shape,
+        params.xi_v_symmetric,
+    )
     if key in _XI_CACHE:
         return _XI_CACHE[key]
     from scipy.optimize import linprog
@@ -847,7 +857,10 @@ def _xi_extents(params: LocalProblemParams) -> np.ndarray:
         for sg in (1.0, -1.0):
             c = np.zeros(m)
             c[a] = -sg
-            res = linprog(c, A_ub=params.xi_v_H, b_ub=params.xi_v_h, bounds=[(None, None)] * m)
+            H, h = params.xi_v_H, params.xi_v_h
+            if params.xi_v_symmetric:
+                H, h = np.vstack([H, -H]), np.tile(h, 2)
+            res = linprog(c, A_ub=H, b_ub=h, bounds=[(None, None)] * m)
             val = -res.fun if res.status == 0 else math.inf
             best = max(best, val)
         ext[a] = best
@@ -927,6 +940,8 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
         ub_xi = np.tile(p.xi_v_h, (st.N + 1, 1))
         ub_xi[1:] *= 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
         row_ub[st.R_xi[nom]] = ub_xi
+        if p.xi_v_symmetric:
+            row_lb[st.R_xi[nom]] = -ub_xi
     elif not relax:
         lo_b, hi_b = st.xi_box
         # k = 0 is the measured speed: outside the box, P_i(t) is infeasible (HiGHS's primal

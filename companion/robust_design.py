@@ -67,6 +67,7 @@ class RobustDesign:
     xi: RobustXi
     xi_H: np.ndarray
     xi_h: np.ndarray
+    xi_H_half: np.ndarray  # one row of each +/- pair of xi_H (ranged rows in P_i(t))
     v_nominal_m_s: float
     a_nominal_m_s2: float
     zone_half_width_m: float
@@ -244,7 +245,8 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
             Ak = ax.A @ Ak
     H = _expand_rows(H_ax, n, D)
     h = np.tile(h_ax, n)
-    for arr in (H, h, K_full):
+    H_half = _expand_rows(Gn, n, D)
+    for arr in (H, h, H_half, K_full):
         arr.setflags(write=False)
     active = not (inner.ideal and dist.zero)
     return RobustDesign(
@@ -260,6 +262,7 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         xi=xi,
         xi_H=H,
         xi_h=h,
+        xi_H_half=H_half,
         v_nominal_m_s=v_nom,
         a_nominal_m_s2=a_plan,
         zone_half_width_m=hw + tube.e_pos_m,

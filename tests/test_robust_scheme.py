@@ -7,6 +7,7 @@ nominal one cannot.
 """
 
 import numpy as np
+import pytest
 
 from companion.robust_design import design_robust
 from companion.scheme import VehicleScheme
@@ -91,3 +92,46 @@ def test_a_robust_vehicle_tells_its_peers_the_nominal_state_it_plans_from():
             assert not np.allclose(told, meas)
         prev = res.next_state
         x = x + np.array([0.2 * x[2], 0.2 * x[3], 0.0, 0.0])
+
+
+def test_symmetric_xi_rows_are_the_same_constraint_as_both_halves():
+    """P_i(t) writes the robust (16c) rows as ranged rows; the same set as the +/- pairs."""
+    import dataclasses
+
+    from companion.local_problem import LocalProblem
+    from companion.scheme import PeerInfo, local_params
+
+    d = base_dict()
+    d["model"]["inner_loop_tau_s"] = 0.3
+    d["rhc"]["time_limit_s"] = 10.0
+    d["formation"] = {
+        "reference_start": [0.0, 0.0],
+        "reference_velocity": [1.0, 0.0],
+        "slots": [[0.0, 0.0], [0.0, 6.0]],
+    }
+    d["vehicles"] = [
+        {"id": 1, "position": [0.0, 0.0], "velocity": [1.0, 0.0]},
+        {"id": 2, "position": [0.0, 6.0], "velocity": [1.0, 0.0]},
+    ]
+    s = parse_scenario(d, "<sym>")
+    design = design_sets(s)
+    rd = design_robust(s, design)
+    half = local_params(s, design, robust=rd)
+    assert half.xi_v_symmetric and half.xi_v_H.shape[0] * 2 == rd.xi_H.shape[0]
+    both = dataclasses.replace(half, xi_v_H=rd.xi_H, xi_v_h=rd.xi_h, xi_v_symmetric=False)
+    scheme = VehicleScheme(s, 0, design=design)
+    rng = np.random.default_rng(5)
+    seen = set()
+    for _ in range(12):
+        x = np.zeros(rd.model.n_states)
+        x[:4] = [0.0, 0.0, rng.uniform(0.0, 1.6), rng.uniform(-0.6, 0.6)]
+        x[4:6] = rng.uniform(-0.6, 0.6, 2)  # the achieved acceleration
+        peer = PeerInfo(id=2, x=np.array([rng.uniform(-3, 3), 6.0, 1.0, 0.0]))
+        inp, _, _ = scheme.local_input(0.0, x, [peer])
+        a = LocalProblem(half, 1, 0).solve(inp)
+        b = LocalProblem(both, 1, 0).solve(inp)
+        assert a.status is b.status
+        seen.add(a.feasible)
+        if a.feasible:
+            assert a.objective == pytest.approx(b.objective, rel=1e-6, abs=1e-6)
+    assert seen == {True, False}  # the instances test both verdicts
