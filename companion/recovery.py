@@ -68,6 +68,11 @@ class RecoveryDirective:
 
 
 _NORMAL = RecoveryDirective(Directive.NORMAL)
+# a mover this far inside an obstacle's margin is really in it (the margin is left out of its
+# detour); less is the rounding of P_i(t)'s own obstacle rows
+_OBSTACLE_INSIDE_TOL_M = 0.25
+# right-hand rule: a way round on the left counts this much longer (see waypoint)
+_LEFT_PENALTY = 0.15
 
 
 @dataclass(frozen=True)
@@ -177,24 +182,31 @@ class DeadlockRecovery:
             sorted(members, key=lambda m: (-round(float(np.linalg.norm(pos[m] - c)), 6), m))
         )
 
-    def _blockers(self, p2: np.ndarray, holders: list[np.ndarray]) -> list[tuple]:
-        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe) and the
-        enlarged obstacles. A zone the mover is already in shrinks to the hard 2 hw, or is left
-        out if the mover is inside that too (an overlapping start: P_i(t) pushes it out)."""
+    def _blockers(
+        self, p2: np.ndarray, holders: list[np.ndarray], others: list[np.ndarray] = ()
+    ) -> list[tuple]:
+        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
+        of the other peers near it (``others``: they need not hold to be in the way; a vehicle
+        behind another in a column must go round it, not push it) and the enlarged obstacles.
+        A zone the mover is already in shrinks to the hard 2 hw, or is left out if the mover is
+        inside that too (an overlapping start: P_i(t) pushes it out). An obstacle's margin is
+        only left out when the mover is well inside it: P_i(t) keeps the mover out of it up to
+        rounding, so a mover pressed against it is outside."""
 
         def inside(q, lo, hi):
             return bool(np.all(q > lo) and np.all(q < hi))
 
         boxes = []
-        for h in holders:
+        for h in list(holders) + list(others):
             for grow in (2 * self.hw + self.d_safe, 2 * self.hw):
                 lo, hi = h[:2] - grow, h[:2] + grow
                 if not inside(p2, lo, hi):
                     boxes.append((lo, hi))
                     break
+        tol = _OBSTACLE_INSIDE_TOL_M
         for ob in self.obstacles:
             lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
-            if not inside(p2, lo, hi):
+            if not inside(p2, lo + tol, hi - tol):
                 boxes.append((lo, hi))
         return boxes
 
@@ -220,7 +232,13 @@ class DeadlockRecovery:
             return None
         return min(cands, key=lambda q: (float(np.linalg.norm(q - g2)), tuple(q)))
 
-    def _ways(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]):
+    def _ways(
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[np.ndarray] = (),
+    ):
         """Shortest ways to the (reachable) goal around the blockers, by Dijkstra from the goal
         over a visibility graph of the box corners (outset by the clearance).
 
@@ -228,13 +246,14 @@ class DeadlockRecovery:
         ``dist[k]`` is the length of the best way from node k to g2, ``prev[k]`` its next node.
         None if the goal cannot be reached at all (covered, with no free point near it)."""
         p2 = np.asarray(p[:2], float)
-        boxes = self._blockers(p2, holders)
+        boxes = self._blockers(p2, holders, others)
         g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
         if g2 is None:
             return None
 
         def visible(a: np.ndarray, b: np.ndarray) -> bool:
-            shrink = 1e-6
+            # a mover pressed against a box (within the rounding of P_i(t)) still sees past it
+            shrink = _OBSTACLE_INSIDE_TOL_M
             return not any(segment_hits_box(a, b, lo + shrink, hi - shrink) for lo, hi in boxes)
 
         c = self.cfg.clearance_m
@@ -263,11 +282,17 @@ class DeadlockRecovery:
                         dist[j], prev[j] = alt, k
         return nodes, dist, prev, g2, visible
 
-    def way_length(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]) -> float:
+    def way_length(
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[np.ndarray] = (),
+    ) -> float:
         """Length of the shortest way p -> goal round the holders and obstacles [m] (to the
         nearest free point, plus the rest in a straight line, when the goal is covered). This
         is how a mover's progress is judged: going round a blocker is progress."""
-        ways = self._ways(p, goal, holders)
+        ways = self._ways(p, goal, holders, others)
         straight = float(np.linalg.norm(np.asarray(goal[:2]) - np.asarray(p[:2])))
         if ways is None or not np.isfinite(ways[1][0]):
             return straight
@@ -275,26 +300,47 @@ class DeadlockRecovery:
         return float(ways[1][0]) + float(np.linalg.norm(np.asarray(goal[:2]) - g2))
 
     def waypoint(
-        self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[np.ndarray] = (),
     ) -> np.ndarray | None:
         """Next corner of the shortest way p -> goal round the blockers (:meth:`_ways`), or None
-        if the way is straight. The previous corner is kept while it stays visible and its way
-        is within 10 % of the best, so that the mover does not hesitate between two equally
-        short ways round. A goal covered by a holder's zone is replaced by the nearest point
-        outside it (the mover waits there until the holder's own turn)."""
+        if the way is straight.
+
+        Right-hand rule: a way whose first corner is on the left of the line p -> goal counts
+        ``_LEFT_PENALTY`` longer. Two vehicles that meet head-on both pass on their right, on
+        opposite sides of each other, instead of choosing the same side by symmetry; a
+        vehicle behind another passes it on the right. The previous corner is kept while it
+        stays visible and its way is within 10 % of the best, so that the mover does not
+        hesitate between two equally short ways round. A goal covered by a blocker's zone is
+        replaced by the nearest point outside it (the mover waits there)."""
         n = p.shape[0]
-        ways = self._ways(p, goal, holders)
+        ways = self._ways(p, goal, holders, others)
         if ways is None or not np.isfinite(ways[1][0]):
             self._wp = None
             return None  # boxed in: aim straight, P_i(t) and the turn timeout handle it
         nodes, dist, prev, g2, visible = ways
         p2 = nodes[0]
+        d_goal = np.asarray(goal[:2], float) - p2
+
+        def cost(k: int) -> float:
+            c = float(np.linalg.norm(nodes[k] - p2)) + float(dist[k])
+            q = nodes[k] - p2
+            if k != 1 and d_goal[0] * q[1] - d_goal[1] * q[0] < 0:  # left of the way (NED)
+                c *= 1.0 + _LEFT_PENALTY
+            return c
+
+        cands = [k for k in range(1, len(nodes)) if np.isfinite(dist[k]) and visible(p2, nodes[k])]
         best = int(prev[0])
+        if cands:
+            best = min(cands, key=lambda k: (cost(k), k))
         if self._wp is not None and visible(p2, self._wp):
             k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
-            if np.linalg.norm(nodes[k] - self._wp) < 1e-6:
-                keep = float(np.linalg.norm(p2 - self._wp)) + dist[k]
-                if keep <= 1.1 * dist[0] and np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m:
+            if np.linalg.norm(nodes[k] - self._wp) < 1e-6 and k in cands:
+                far = np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m
+                if far and cost(k) <= 1.1 * cost(best):
                     best = k
         if best == 1 and np.allclose(g2, goal[:2]):
             self._wp = None
@@ -391,8 +437,11 @@ class DeadlockRecovery:
             if mover not in pos:
                 self._next_turn(t_s)
                 continue
-            holding = [pos[v] for v in self._order[self._turn + 1 :] if v in pos]
-            err = self.way_length(pos[mover], self.goal(mover, t_s), holding)
+            later = self._order[self._turn + 1 :]
+            holding = [pos[v] for v in later if v in pos]
+            err = self.way_length(
+                pos[mover], self.goal(mover, t_s), holding, self._others(mover, later, pos)
+            )
             self._turn_hist.append((t_s, err))
             done = (
                 err <= self.cfg.in_slot_m
@@ -418,10 +467,27 @@ class DeadlockRecovery:
             )
         self._hold_pos = None
         holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
-        wp = self.waypoint(pos[mover], self.goal(mover, t_s), [pos[v] for v in holding])
+        wp = self.waypoint(
+            pos[mover],
+            self.goal(mover, t_s),
+            [pos[v] for v in holding],
+            self._others(mover, holding, pos),
+        )
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _others(
+        self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]
+    ) -> list[np.ndarray]:
+        """Positions of the peers near the mover (within d_min) that do not hold for it: their
+        zones are in the mover's way as much as a holder's (the column case)."""
+        p = pos[mover]
+        return [
+            q
+            for v, q in sorted(pos.items())
+            if v != mover and v not in holding and np.linalg.norm(q - p) <= self.d_min
+        ]
 
     def _next_turn(self, t_s: float) -> None:
         self._turn += 1

@@ -615,14 +615,17 @@ class VehicleScheme:
         )
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
-        """Aim P_i(t) at a waypoint: a static reference at ``wp`` with the own slot at 0 and the
-        neighbours' slots such that their aims (and the formation-keeping offsets) are unchanged."""
+        """Aim P_i(t) at a waypoint: a reference at ``wp`` moving with the formation (the corners
+        are those of peers that fly with it; a static wp made the mover stop there and fall
+        behind), the own slot at 0 and the neighbours' slots such that their aims (and the
+        formation-keeping offsets) are unchanged."""
         n = self.n_axes
-        goals = self._reference(t_s)[0][None, :] + inp.slot_neighbours_m
+        ref = self._reference(t_s)
+        goals = ref[0][None, :] + inp.slot_neighbours_m
         return replace(
             inp,
-            reference_m=np.tile(wp, (self.params.horizon + 1, 1)),
-            reference_velocity_m_s=np.zeros(n),
+            reference_m=wp[None, :n] + (ref - ref[0]),
+            reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
             slot_self_m=np.zeros(n),
             slot_neighbours_m=(goals - wp).reshape(len(nbrs), n),
         )

@@ -1,0 +1,203 @@
+"""``formation bench --only liveness``: dead-lock freedom on random geometry (issue 11).
+
+The geometry-only randomization: :class:`companion.randomize.RandomizeOptions` with every
+disturbance zeroed (wind, lag, noise, peer loss and delay), obstacles spread over a 40 s route,
+for 6 vehicles (the paper preset as base), 12 (configs/scale_12.toml) and 20 (the first 20 of
+configs/scale_50.toml). Each run flies 90 s in-process (:func:`companion.team.run_team`) with
+the solver time limit lifted, so that the figures do not depend on how busy the machine is.
+
+Per team size: completion rate (formation reached and held), time to formation p50 / p95 and
+its ratio to a lower bound, recovery episodes per run, collisions. The lower bound of a run is
+the largest over its vehicles of the straight-line time to the slot at the nominal limits:
+from rest-or-initial velocity, accelerate at ``a_er / alpha`` to ``v_er / beta`` and fly the
+distance between the start and the moving slot (the slot's motion is folded in by solving for
+the interception time). Nothing can be faster; a ratio of 1 is out of reach of any planner
+that has to go round others.
+
+Seeds: campaign seed 1111 (6), 1212 (12), 2020 (20); run k uses the generator of
+``tools.montecarlo_cmd.run_seed_sequence(seed, k)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from companion.config import DEFAULT_CONFIG, load_scenario, parse_scenario
+from companion.randomize import RandomizeOptions
+
+GEOMETRY_ONLY = RandomizeOptions(
+    wind_gust_m_s2=(0.0, 0.0),
+    inner_loop_tau_s=(0.0, 0.0),
+    position_noise_m=(0.0, 0.0),
+    velocity_noise_m_s=(0.0, 0.0),
+    peer_delay_steps=(0, 0),
+    peer_loss=(0.0, 0.0),
+    route_duration_s=40.0,
+)
+SEEDS = {6: 1111, 12: 1212, 20: 2020}
+DURATION_S = 90.0
+TARGETS = {6: 0.98, 12: 0.95, 20: 0.95}  # completion
+TARGET_P50_RATIO = 1.5  # 6 vehicles
+
+
+def base_scenario(n_vehicles: int):
+    """The base a randomized run of ``n_vehicles`` is drawn around."""
+    cfg = Path(__file__).resolve().parent.parent / "configs"
+    if n_vehicles == 6:
+        base = load_scenario(DEFAULT_CONFIG)
+    elif n_vehicles == 12:
+        base = load_scenario(cfg / "scale_12.toml")
+    else:
+        big = load_scenario(cfg / "scale_50.toml")
+        d = copy.deepcopy(big.raw)
+        d["vehicles"] = d["vehicles"][:n_vehicles]
+        d["formation"]["slots"] = d["formation"]["slots"][:n_vehicles]
+        d["name"] = f"scale_{n_vehicles}"
+        base = parse_scenario(d, f"{big.source}#first{n_vehicles}")
+    d = copy.deepcopy(base.raw)
+    d.setdefault("rhc", {})["time_limit_s"] = 10.0  # never binds: machine-independent figures
+    d.setdefault("sim", {})["duration_s"] = DURATION_S
+    return parse_scenario(d, base.source)
+
+
+def scenario(n_vehicles: int, k: int, seed: int | None = None):
+    """Run ``k`` of the campaign for ``n_vehicles`` (geometry only)."""
+    from tools.montecarlo_cmd import randomized_scenario
+
+    base = base_scenario(n_vehicles)
+    s = randomized_scenario(base, SEEDS[n_vehicles] if seed is None else seed, k, GEOMETRY_ONLY)
+    return replace(s, name=f"liveness{n_vehicles}_{k}")
+
+
+def lower_bound_s(s) -> float:
+    """Largest straight-line time of any vehicle to its (moving) slot at the nominal limits."""
+    n = s.model.dimensions
+    v_max, a_max = s.limits.v_nominal_m_s, s.limits.a_nominal_m_s2
+    r0 = s.formation.reference_start_m[:n]
+    rv = s.formation.reference_velocity_m_s[:n]
+    worst = 0.0
+    for k, v in enumerate(s.vehicles):
+        p0 = v.position_m[:n]
+        slot = r0 + s.formation.slots_m[k][:n]
+
+        def reach(t, p0=p0, slot=slot):
+            # farthest a vehicle gets in t from rest at the limits (the initial speed only helps
+            # along its direction; ignored, which keeps the bound a lower bound only for starts
+            # near rest, so the initial speed is credited in full below)
+            ta = v_max / a_max
+            return 0.5 * a_max * t * t if t <= ta else 0.5 * a_max * ta * ta + v_max * (t - ta)
+
+        v0 = float(np.linalg.norm(v.velocity_m_s[:n]))
+        lo, hi = 0.0, 1e4
+        for _ in range(60):  # bisection: earliest t with reach(t) + v0 t >= |slot(t) - p0|
+            t = 0.5 * (lo + hi)
+            if reach(t) + v0 * t >= float(np.linalg.norm(slot + rv * t - p0)):
+                hi = t
+            else:
+                lo = t
+        worst = max(worst, hi)
+    return worst
+
+
+def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
+    from companion.team import run_team, summarize
+
+    s = scenario(n_vehicles, k, seed)
+    t0 = time.perf_counter()
+    run = run_team(s, duration_s=DURATION_S)
+    summ = summarize(run)
+    tf = summ["time_to_formation_s"]
+    lb = lower_bound_s(s)
+    return {
+        "vehicles": n_vehicles,
+        "run": k,
+        "time_to_formation_s": tf,
+        "lower_bound_s": round(lb, 2),
+        "ratio": None if tf is None else round(tf / max(lb, 1e-6), 2),
+        "collisions": summ["collisions"],
+        "obstacle_intrusions": summ["obstacle_intrusions"],
+        "emergency_events": summ["emergency_events"],
+        "recoveries": summ["deadlock_recoveries"],
+        "min_separation_m": round(summ["min_separation_m"], 2),
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _pct(xs, q):
+    return None if not xs else round(float(np.percentile(xs, q)), 1)
+
+
+def summarize_rows(rows: list[dict]) -> dict:
+    done = [r for r in rows if r["time_to_formation_s"] is not None]
+    tf = [r["time_to_formation_s"] for r in done]
+    ratio = [r["ratio"] for r in done]
+    return {
+        "runs": len(rows),
+        "completed": len(done),
+        "completion": round(len(done) / max(len(rows), 1), 3),
+        "formation_p50_s": _pct(tf, 50),
+        "formation_p95_s": _pct(tf, 95),
+        "ratio_p50": None if not ratio else round(float(np.percentile(ratio, 50)), 2),
+        "ratio_p95": None if not ratio else round(float(np.percentile(ratio, 95)), 2),
+        "recoveries_per_run": round(float(np.mean([r["recoveries"] for r in rows])), 2)
+        if rows
+        else None,
+        "collisions": sum(r["collisions"] for r in rows),
+        "obstacle_intrusions": sum(r["obstacle_intrusions"] for r in rows),
+        "never": [r["run"] for r in rows if r["time_to_formation_s"] is None],
+    }
+
+
+def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> dict:
+    """Fly ``runs[n]`` scenarios per team size (default 12 / 6 / 3; ``quick``: 3 / 1 / 0)."""
+    runs = runs or ({6: 3, 12: 1, 20: 0} if quick else {6: 12, 12: 6, 20: 3})
+    out: dict = {"duration_s": DURATION_S, "seeds": SEEDS, "sizes": {}}
+    table = [
+        "| vehicles | runs | completion | formation p50 / p95 | ratio to bound p50 / p95 "
+        "| recoveries / run | collisions |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for nv, count in runs.items():
+        if count <= 0:
+            continue
+        rows = [fly(nv, k) for k in range(count)]
+        summ = summarize_rows(rows)
+        summ["target_completion"] = TARGETS[nv]
+        summ["meets_target"] = bool(
+            summ["completion"] >= TARGETS[nv]
+            and summ["collisions"] == 0
+            and (nv != 6 or (summ["ratio_p50"] or np.inf) <= TARGET_P50_RATIO)
+        )
+        out["sizes"][str(nv)] = {"summary": summ, "rows": rows}
+        table.append(
+            f"| {nv} | {summ['runs']} | {100 * summ['completion']:.0f} % | "
+            f"{summ['formation_p50_s']} / {summ['formation_p95_s']} s | "
+            f"{summ['ratio_p50']} / {summ['ratio_p95']} | {summ['recoveries_per_run']} | "
+            f"{summ['collisions']} |"
+        )
+    out["table"] = "\n".join(table)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m tools.bench_liveness")
+    ap.add_argument("--vehicles", type=int, default=6, choices=sorted(SEEDS))
+    ap.add_argument("--runs", default="0:12", help="range a:b of run indices")
+    ap.add_argument("--seed", type=int, default=None)
+    args = ap.parse_args(argv)
+    a, b = (int(x) for x in args.runs.split(":"))
+    for k in range(a, b):
+        print(json.dumps(fly(args.vehicles, k, args.seed)), flush=True)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
