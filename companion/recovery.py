@@ -73,6 +73,8 @@ _NORMAL = RecoveryDirective(Directive.NORMAL)
 _OBSTACLE_INSIDE_TOL_M = 0.25
 # right-hand rule: a way round on the left counts this much longer (see waypoint)
 _LEFT_PENALTY = 0.15
+# a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
+_PUSH_GAP_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ class DeadlockRecovery:
         self._hold_pos: np.ndarray | None = None
         self._cooldown_until = -np.inf
         self._wp: np.ndarray | None = None
+        self._detouring = False  # a solo detour runs (see _solo_detour)
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -183,7 +186,11 @@ class DeadlockRecovery:
         )
 
     def _blockers(
-        self, p2: np.ndarray, holders: list[np.ndarray], others: list[np.ndarray] = ()
+        self,
+        p2: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[np.ndarray] = (),
+        g2: np.ndarray | None = None,
     ) -> list[tuple]:
         """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
         of the other peers near it (``others``: they need not hold to be in the way; a vehicle
@@ -197,12 +204,16 @@ class DeadlockRecovery:
             return bool(np.all(q > lo) and np.all(q < hi))
 
         boxes = []
-        for h in list(holders) + list(others):
+        for h in holders:
             for grow in (2 * self.hw + self.d_safe, 2 * self.hw):
                 lo, hi = h[:2] - grow, h[:2] + grow
                 if not inside(p2, lo, hi):
                     boxes.append((lo, hi))
                     break
+        for h in others:  # nominal peers: their hard zone, unless it covers the own goal
+            lo, hi = h[:2] - 2 * self.hw, h[:2] + 2 * self.hw
+            if not inside(p2, lo, hi) and (g2 is None or not inside(g2, lo, hi)):
+                boxes.append((lo, hi))
         tol = _OBSTACLE_INSIDE_TOL_M
         for ob in self.obstacles:
             lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
@@ -246,7 +257,7 @@ class DeadlockRecovery:
         ``dist[k]`` is the length of the best way from node k to g2, ``prev[k]`` its next node.
         None if the goal cannot be reached at all (covered, with no free point near it)."""
         p2 = np.asarray(p[:2], float)
-        boxes = self._blockers(p2, holders, others)
+        boxes = self._blockers(p2, holders, others, np.asarray(goal[:2], float))
         g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
         if g2 is None:
             return None
@@ -390,6 +401,12 @@ class DeadlockRecovery:
             if vid not in pos:  # not heard of this step: its history is no longer continuous
                 del self._hist[vid]
 
+        d = self._episode_step(t_s, pos)
+        if d.kind is Directive.NORMAL:
+            d = self._solo_detour(t_s, pos, d)
+        return d
+
+    def _episode_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
         if self._order:
             self._merge_stuck(t_s, pos)
             return self._in_episode(t_s, pos)
@@ -405,6 +422,30 @@ class DeadlockRecovery:
         self._turn_hist.clear()
         self._hold_pos = None
         return self._in_episode(t_s, pos)
+
+    def _solo_detour(
+        self, t_s: float, pos: Mapping[int, np.ndarray], d: RecoveryDirective
+    ) -> RecoveryDirective:
+        """A vehicle not held by an episode whose own slot error has stalled (released early
+        in an episode, or in the cool-down after one) aims at the next corner of its way round
+        the obstacles and the peers near it, until that way is straight. This needs nobody
+        else: a vehicle stuck alone at an obstacle or behind a peer in a column gets going at
+        once instead of waiting for an episode whose turns are all someone else's."""
+        own = self.own_id
+        h = self._hist.get(own)
+        others = self._others(own, (), pos)
+        goal = self.goal(own, t_s)
+        if not (
+            self._detouring
+            or (h is not None and self._stalled(h, t_s))
+            or self._pushing(pos[own], goal, others)
+        ):
+            return d
+        wp = self.waypoint(pos[own], goal, [], others)
+        self._detouring = wp is not None
+        if wp is None:
+            return d
+        return RecoveryDirective(Directive.NORMAL, d.episode, d.order, waypoint_m=wp)
 
     def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
         """Peers found stuck next to the cluster after the episode began join it, last.
@@ -460,11 +501,14 @@ class DeadlockRecovery:
             self._hold_pos = None
             return RecoveryDirective(Directive.NORMAL, self.episodes, order)
         if rank > self._turn:
-            if self._hold_pos is None:
-                self._hold_pos = pos[self.own_id].copy()
-            return RecoveryDirective(
-                Directive.HOLD, self.episodes, order, hold_pos_m=self._hold_pos
-            )
+            if self._hold_pos is None:  # kept in the formation frame: r(t) + this
+                self._hold_pos = pos[self.own_id] - (self.r0 + self.rv * t_s)
+            here = self.r0 + self.rv * t_s + self._hold_pos
+            if np.any(self.rv != 0.0):
+                # the formation moves: hold the place in it (P_i(t) aimed there, with every
+                # constraint), not in the ground frame, which would leave the holder behind
+                return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
+            return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
         holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
         wp = self.waypoint(
@@ -476,6 +520,25 @@ class DeadlockRecovery:
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _pushing(self, p: np.ndarray, goal: np.ndarray, others: list[np.ndarray]) -> bool:
+        """Whether a peer right next to the vehicle (zones about to touch) covers its straight
+        way to the goal. The 1-norm cost of the short horizon then has its minimum behind the
+        peer, and the vehicle pushes it along (its slot error still shrinks, slowly, so no
+        stall is seen): the column case."""
+        near = 2 * self.hw + self.d_safe + _PUSH_GAP_M
+        p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
+        for q in others:
+            q2 = np.asarray(q[:2], float)
+            if np.max(np.abs(q2 - p2)) > near:
+                continue
+            lo, hi = q2 - 2 * self.hw, q2 + 2 * self.hw
+            if np.all(g2 > lo) and np.all(g2 < hi):
+                continue  # the goal is in the peer's zone: going round does not help
+            tol = _OBSTACLE_INSIDE_TOL_M
+            if segment_hits_box(p2, g2, lo + tol, hi - tol):
+                return True
+        return False
 
     def _others(
         self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]

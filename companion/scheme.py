@@ -389,8 +389,11 @@ class VehicleScheme:
         n = self.n_axes
         usable = self._fresh(peers)
         stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
-        held = [p for p in usable if p.id in holders]
-        usable = [p for p in usable if p.id not in holders]
+        # a holder in emergency is a static box (it stops round r_e); one that holds its place
+        # in a moving formation solves its own P_i(t) and stays a neighbour
+        moving = bool(np.any(self.scenario.formation.reference_velocity_m_s[:n] != 0.0))
+        held = [p for p in usable if p.id in holders and (p.emergency or not moving)]
+        usable = [p for p in usable if p not in held]
         positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
         rhc = self.scenario.rhc
         rows = select_neighbours(
@@ -479,7 +482,7 @@ class VehicleScheme:
         if self.recovery is not None:
             fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
             directive = self.recovery.update(t_s, x[:n], fresh)
-            if directive.kind is Directive.HOLD:
+            if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 return self._hold(t_s, x, directive, ())
         inp, nbrs, stale = self.local_input(
             t_s,
@@ -551,7 +554,7 @@ class VehicleScheme:
         if self.recovery is not None:
             fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
             directive = self.recovery.update(t_s, xh[:n], fresh)
-            if directive.kind is Directive.HOLD:
+            if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 self._z = None
                 res = self._hold(t_s, xh, directive, ())
                 res = replace(res, next_state=self.model.step(xh, res.u)[: 2 * n])
