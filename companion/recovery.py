@@ -189,11 +189,12 @@ class DeadlockRecovery:
         self,
         p2: np.ndarray,
         holders: list[np.ndarray],
-        others: list[np.ndarray] = (),
+        others: list[tuple[np.ndarray, bool]] = (),
         g2: np.ndarray | None = None,
     ) -> list[tuple]:
         """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
-        of the other peers near it (``others``: they need not hold to be in the way; a vehicle
+        of the other peers near it (``others``: (position, settled in its slot) pairs; they need
+        not hold to be in the way; a vehicle
         behind another in a column must go round it, not push it) and the enlarged obstacles.
         A zone the mover is already in shrinks to the hard 2 hw, or is left out if the mover is
         inside that too (an overlapping start: P_i(t) pushes it out). An obstacle's margin is
@@ -210,10 +211,12 @@ class DeadlockRecovery:
                 if not inside(p2, lo, hi):
                     boxes.append((lo, hi))
                     break
-        for h in others:  # nominal peers: their hard zone, unless it covers the own goal
+        for h, settled in others:  # nominal peers: their hard zone, unless that covers the
+            # own goal while the peer is settled in its slot (it will not move out of the way)
             lo, hi = h[:2] - 2 * self.hw, h[:2] + 2 * self.hw
-            if not inside(p2, lo, hi) and (g2 is None or not inside(g2, lo, hi)):
-                boxes.append((lo, hi))
+            if inside(p2, lo, hi) or (settled and g2 is not None and inside(g2, lo, hi)):
+                continue
+            boxes.append((lo, hi))
         tol = _OBSTACLE_INSIDE_TOL_M
         for ob in self.obstacles:
             lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
@@ -248,7 +251,7 @@ class DeadlockRecovery:
         p: np.ndarray,
         goal: np.ndarray,
         holders: list[np.ndarray],
-        others: list[np.ndarray] = (),
+        others: list[tuple[np.ndarray, bool]] = (),
     ):
         """Shortest ways to the (reachable) goal around the blockers, by Dijkstra from the goal
         over a visibility graph of the box corners (outset by the clearance).
@@ -298,7 +301,7 @@ class DeadlockRecovery:
         p: np.ndarray,
         goal: np.ndarray,
         holders: list[np.ndarray],
-        others: list[np.ndarray] = (),
+        others: list[tuple[np.ndarray, bool]] = (),
     ) -> float:
         """Length of the shortest way p -> goal round the holders and obstacles [m] (to the
         nearest free point, plus the rest in a straight line, when the goal is covered). This
@@ -315,7 +318,7 @@ class DeadlockRecovery:
         p: np.ndarray,
         goal: np.ndarray,
         holders: list[np.ndarray],
-        others: list[np.ndarray] = (),
+        others: list[tuple[np.ndarray, bool]] = (),
     ) -> np.ndarray | None:
         """Next corner of the shortest way p -> goal round the blockers (:meth:`_ways`), or None
         if the way is straight.
@@ -521,20 +524,22 @@ class DeadlockRecovery:
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
 
-    def _pushing(self, p: np.ndarray, goal: np.ndarray, others: list[np.ndarray]) -> bool:
+    def _pushing(
+        self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
+    ) -> bool:
         """Whether a peer right next to the vehicle (zones about to touch) covers its straight
         way to the goal. The 1-norm cost of the short horizon then has its minimum behind the
         peer, and the vehicle pushes it along (its slot error still shrinks, slowly, so no
         stall is seen): the column case."""
         near = 2 * self.hw + self.d_safe + _PUSH_GAP_M
         p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
-        for q in others:
+        for q, settled in others:
             q2 = np.asarray(q[:2], float)
             if np.max(np.abs(q2 - p2)) > near:
                 continue
             lo, hi = q2 - 2 * self.hw, q2 + 2 * self.hw
-            if np.all(g2 > lo) and np.all(g2 < hi):
-                continue  # the goal is in the peer's zone: going round does not help
+            if settled and np.all(g2 > lo) and np.all(g2 < hi):
+                continue  # the goal is in a settled peer's zone: going round does not help
             tol = _OBSTACLE_INSIDE_TOL_M
             if segment_hits_box(p2, g2, lo + tol, hi - tol):
                 return True
@@ -542,15 +547,19 @@ class DeadlockRecovery:
 
     def _others(
         self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]
-    ) -> list[np.ndarray]:
-        """Positions of the peers near the mover (within d_min) that do not hold for it: their
-        zones are in the mover's way as much as a holder's (the column case)."""
+    ) -> list[tuple[np.ndarray, bool]]:
+        """The peers near the mover (within d_min) that do not hold for it, as (position,
+        settled in its slot) pairs: their zones are in the mover's way as much as a holder's
+        (the column case)."""
         p = pos[mover]
-        return [
-            q
-            for v, q in sorted(pos.items())
-            if v != mover and v not in holding and np.linalg.norm(q - p) <= self.d_min
-        ]
+        out = []
+        for v, q in sorted(pos.items()):
+            if v == mover or v in holding or np.linalg.norm(q - p) > self.d_min:
+                continue
+            h = self._hist.get(v)
+            settled = bool(h) and h[-1][1] <= self.cfg.in_slot_m
+            out.append((q, settled))
+        return out
 
     def _next_turn(self, t_s: float) -> None:
         self._turn += 1
