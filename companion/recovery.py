@@ -1,10 +1,12 @@
-"""Dead-lock detection and recovery (Section IV, behaviours ii and iii).
+"""Dead-lock detection and recovery (Section IV, behaviours ii and iii; issue 11).
 
 The decentralized scheme can stall: all vehicles in emergency (ii), or some in emergency and the
 rest held back by the cost coupling (iii); with a short horizon a vehicle also stalls behind an
-obstacle or a stopped peer right on its way (a local minimum of P_i(t)). The paper's way out is a
-centralized recovery whose feasibility is guaranteed because "the vehicles could fly one after
-the other starting from the outside". This module implements exactly that rule, decentralized:
+obstacle or a peer right on its way (a local minimum of the 1-norm cost of P_i(t)), or pushes
+a peer along instead of passing it (the column case). The paper's way out is a centralized
+recovery whose feasibility is guaranteed because "the vehicles could fly one after the other
+starting from the outside". This module implements that rule, decentralized, and adds what
+makes it work while the formation moves:
 
 * **Detection.** Every vehicle keeps, for itself and every peer it hears, the slot error
   ``|p - (r(t) + s)|`` over time. A vehicle is *stuck* when its error is above
@@ -15,18 +17,56 @@ the other starting from the outside". This module implements exactly that rule, 
   the cluster's centroid, ties by id. Every member computes the same order from the same shared
   data (positions and slots), so no extra message is needed.
 * **Turns.** The vehicle whose turn it is proceeds (``MOVE``), the others after it hold
-  (``HOLD``: the emergency controller (4) around where they are, logic state 1, so that everybody
-  predicts them exactly by the ELSE branch of (16)); those before it are released (``NORMAL``).
-  A turn ends when the mover is in its slot, stops progressing, or times out; each member sees
-  that from the mover's broadcast positions.
-* **Detours.** The mover aims at its slot; when the straight way there crosses the zone of a
-  holding vehicle or an (enlarged) obstacle, it aims at the next corner of the shortest way round
-  them (a visibility graph over the box corners), which turns the local minimum of the short
-  horizon into a descent direction for the 1-norm cost of P_i(t).
+  (``HOLD``), those before it are released (``NORMAL``). A turn ends when the mover is in its
+  slot, stops progressing, or times out; each member sees that from the mover's broadcasts.
+* **Holding in the formation frame.** With a static reference a holder stops by its emergency
+  controller (4) around where it is (logic state 1, so everybody predicts it exactly by the
+  ELSE branch of (16), and the mover may plan against it as a static box). When the reference
+  moves, a holder stopped in the ground frame falls behind the formation by ``|v_r|`` per
+  second of the turn and the whole team waits for it afterwards. Then the holder keeps its
+  *place in the formation* instead: P_i(t) (every constraint, nominal logic state) aimed at
+  ``r(t) + (p_hold - r(t_hold))``. It stays an ordinary neighbour of everybody, predicted as
+  any nominal peer; no moving r_e is needed.
+* **Detours (right-hand rule).** The mover aims at its slot; when the straight way there crosses
+  the zone of a holder, of another peer near it, or an (enlarged) obstacle, it aims at the next
+  corner of the shortest way round them (a visibility graph over the box corners), moving with
+  the formation. A way whose first corner is on the left of the line to the goal counts 15 %
+  longer, so two vehicles that meet head-on, or four at a crossing, all pass on their right
+  instead of choosing the same side by symmetry.
+* **Solo detours.** A vehicle that nobody holds for gets the same detour, at once, when its own
+  error stalls or when a peer within two zone contacts covers its straight way (it would push
+  it along: the column case, where the error still shrinks slowly and no stall is seen). It
+  keeps the detour until its straight way is free. This is what frees an "episode of one" (a
+  vehicle stuck at an obstacle, or behind a peer that is not stuck itself).
 
-Safety never depends on this module: the mover still solves P_i(t) with every constraint, and
-falls back to its emergency stop when that is infeasible. Recovery only changes *targets* (and
-who holds), so a member that sees the order slightly differently costs time, not separation.
+**Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
+latest and an episode has at most as many turns as members, so every episode ends; a new one
+needs a fresh full window of no progress after a cool-down, so episodes cannot chain without
+a stall being shown again. A solo detour ends when the straight way is free, and it never
+holds anybody. (b) Within a turn, the holders keep their places (static, or fixed in the
+formation frame, which moves with the mover's reference too) and the obstacles do not move in
+the ground frame. Let L be the length of the mover's shortest way to its (reachable) goal
+round those boxes. The segment to the aimed corner is free of every box, so aiming at it the
+1-norm cost of P_i(t) has no minimum short of the corner: the short-horizon local minimum that
+the straight aim has behind a blocker is gone, and L decreases while P_i(t) is feasible and
+no non-holding neighbour is in that segment. The corner is kept while its way stays within
+10 % of the best, so L cannot oscillate between two equal ways. If L does not decrease by
+``progress_m`` over a window, the turn ends and the next member moves. (c) The outermost member
+of a cluster has the others on one side: its way out and round them exists whenever the free
+space round the cluster is connected with room for a zone (assumption: obstacles leave
+corridors of at least 2 hw + clearance). Once it is out, the cluster is smaller by one, which
+is the paper's "one after the other from the outside". (d) Symmetric meetings (head-on,
+crossings) are resolved before they dead-lock: every vehicle picks its right-hand way by the
+same rule from the same data, and right-hand ways of vehicles that meet from opposite sides
+lie on opposite sides of each other. What is not guaranteed: that a nominal neighbour that
+does not hold keeps out of the mover's segment (it plans its own P_i(t)); a run of such
+encounters can end turns by stall without progress. The benchmark (tools/bench_liveness.py,
+BENCHMARKS.md) measures how often that happens.
+
+Safety never depends on this module: every vehicle still solves P_i(t) with every constraint,
+and falls back to its emergency stop when that is infeasible. Recovery only changes *targets*
+(and who holds), so a member that sees the order slightly differently costs time, not
+separation.
 
 Pure: positions and times in, a directive out.
 """
@@ -55,8 +95,9 @@ class Directive(enum.Enum):
 class RecoveryDirective:
     """What the scheme should do this step.
 
-    ``waypoint_m`` (n_axes,) is set for MOVE when a detour is needed (else the slot is the aim);
-    ``hold_pos_m`` (n_axes,) for HOLD.
+    ``waypoint_m`` (n_axes,) re-aims P_i(t) (a detour corner for MOVE or a solo detour, the
+    place in the moving formation for HOLD); ``hold_pos_m`` (n_axes,) for a HOLD by the
+    emergency controller (static reference).
     """
 
     kind: Directive
@@ -73,8 +114,9 @@ _NORMAL = RecoveryDirective(Directive.NORMAL)
 _OBSTACLE_INSIDE_TOL_M = 0.25
 # right-hand rule: a way round on the left counts this much longer (see waypoint)
 _LEFT_PENALTY = 0.15
-# a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
-_PUSH_GAP_M = 1.0
+# a peer within this many zone contacts (2 hw + d_safe, infinity norm) that covers the straight
+# way counts as pushed along: two zones, about what a vehicle flies in one 2-s horizon
+_PUSH_REACH = 2.0
 
 
 @dataclass(frozen=True)
@@ -527,11 +569,11 @@ class DeadlockRecovery:
     def _pushing(
         self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
     ) -> bool:
-        """Whether a peer right next to the vehicle (zones about to touch) covers its straight
-        way to the goal. The 1-norm cost of the short horizon then has its minimum behind the
+        """Whether a peer near the vehicle (within two zone contacts) covers its straight way
+        to the goal. The 1-norm cost of the short horizon then has its minimum behind the
         peer, and the vehicle pushes it along (its slot error still shrinks, slowly, so no
         stall is seen): the column case."""
-        near = 2 * self.hw + self.d_safe + _PUSH_GAP_M
+        near = _PUSH_REACH * (2 * self.hw + self.d_safe)
         p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
         for q, settled in others:
             q2 = np.asarray(q[:2], float)

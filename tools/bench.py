@@ -83,6 +83,11 @@ def _sections(quick: bool):
 
         return bench_robustness(quick=quick)
 
+    def liveness():
+        from tools.bench_liveness import bench_liveness
+
+        return bench_liveness(quick=quick)
+
     return [
         ("sets", sets),
         ("milp", milp),
@@ -93,6 +98,7 @@ def _sections(quick: bool):
         ("bridge", bridge),
         ("report", report),
         ("robustness", robustness),
+        ("liveness", liveness),
     ]
 
 
