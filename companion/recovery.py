@@ -36,7 +36,10 @@ makes it work while the formation moves:
 * **Solo detours.** A vehicle that nobody holds for gets the same detour, at once, when its own
   error stalls or when a peer within two zone contacts covers its straight way (it would push
   it along: the column case, where the error still shrinks slowly and no stall is seen). It
-  keeps the detour until its straight way is free. This is what frees an "episode of one" (a
+  keeps the detour until its straight way is free, and starts no episode of its own while the
+  detour's way length still shrinks (by ``progress_m`` per window). The push test only applies
+  while the vehicle and the peer are both slow (their errors shrink by less than 0.5 m/s):
+  vehicles on their way at speed are left alone. This is what frees an "episode of one" (a
   vehicle stuck at an obstacle, or behind a peer that is not stuck itself).
 
 **Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
@@ -117,6 +120,8 @@ _LEFT_PENALTY = 0.15
 # a peer within this many zone contacts (2 hw + d_safe, infinity norm) that covers the straight
 # way counts as pushed along: two zones, about what a vehicle flies in one 2-s horizon
 _PUSH_REACH = 2.0
+# ... while its slot error shrinks slower than this [m/s] (about a third of the speed bound)
+_SLOW_M_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -185,6 +190,7 @@ class DeadlockRecovery:
         self._cooldown_until = -np.inf
         self._wp: np.ndarray | None = None
         self._detouring = False  # a solo detour runs (see _solo_detour)
+        self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -446,7 +452,11 @@ class DeadlockRecovery:
             if vid not in pos:  # not heard of this step: its history is no longer continuous
                 del self._hist[vid]
 
-        d = self._episode_step(t_s, pos)
+        if not self._order and self._detouring and not self._stalled(self._detour_hist, t_s):
+            # a solo detour that still shortens its way is not a dead-lock: no episode
+            d = _NORMAL
+        else:
+            d = self._episode_step(t_s, pos)
         if d.kind is Directive.NORMAL:
             d = self._solo_detour(t_s, pos, d)
         return d
@@ -483,13 +493,16 @@ class DeadlockRecovery:
         if not (
             self._detouring
             or (h is not None and self._stalled(h, t_s))
-            or self._pushing(pos[own], goal, others)
+            or (self._slow(h, t_s) and self._pushing(pos[own], goal, self._held_up(t_s, pos)))
         ):
             return d
+        if not self._detouring:
+            self._detour_hist.clear()
         wp = self.waypoint(pos[own], goal, [], others)
         self._detouring = wp is not None
         if wp is None:
             return d
+        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], others)))
         return RecoveryDirective(Directive.NORMAL, d.episode, d.order, waypoint_m=wp)
 
     def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
@@ -565,6 +578,35 @@ class DeadlockRecovery:
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _slow(self, h: deque[tuple[float, float]] | None, t_s: float) -> bool:
+        """The slot error dropped by less than ``_SLOW_M_S`` m/s over the last second: the
+        vehicle is held up (a vehicle on its way at speed is left alone; that kept the paper
+        preset's crossings unchanged)."""
+        if not h or t_s - h[0][0] < 1.0 - 1e-9:
+            return False
+        old = None
+        for tt, e in h:
+            if tt > t_s - 1.0 + 1e-9:
+                break
+            old = (tt, e)
+        if old is None:
+            return False
+        return (old[1] - h[-1][1]) < _SLOW_M_S * (t_s - old[0])
+
+    def _held_up(self, t_s: float, pos: Mapping[int, np.ndarray]) -> list[tuple[np.ndarray, bool]]:
+        """The peers near the own vehicle that are slow themselves (in their slot, stopped, or
+        pushed along): only such a peer makes the own vehicle push. A peer on its way at speed
+        will be gone (the paper preset's crossings at the start)."""
+        p = pos[self.own_id]
+        out = []
+        for v, q in sorted(pos.items()):
+            if v == self.own_id or np.linalg.norm(q - p) > self.d_min:
+                continue
+            h = self._hist.get(v)
+            if self._slow(h, t_s):
+                out.append((q, bool(h) and h[-1][1] <= self.cfg.in_slot_m))
+        return out
 
     def _pushing(
         self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
