@@ -37,10 +37,11 @@ makes it work while the formation moves:
   error stalls or when a peer within two zone contacts covers its straight way (it would push
   it along: the column case, where the error still shrinks slowly and no stall is seen). It
   keeps the detour until its straight way is free, and starts no episode of its own while the
-  detour's way length still shrinks (by ``progress_m`` per window). The push test only applies
-  while the vehicle and the peer are both slow (their errors shrink by less than 0.5 m/s):
-  vehicles on their way at speed are left alone. This is what frees an "episode of one" (a
-  vehicle stuck at an obstacle, or behind a peer that is not stuck itself).
+  detour's way length still shrinks (by ``progress_m`` per window). A peer at zone contact
+  (plus 1 m) always counts; one within two zone contacts only when it is settled in its slot
+  or stalled and the vehicle itself is slow (its error shrinks by less than 0.5 m/s over half
+  a window): vehicles on their way are left alone. This is what frees an
+  "episode of one" (a vehicle stuck at an obstacle, or behind a peer that is not stuck).
 
 **Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
 latest and an episode has at most as many turns as members, so every episode ends; a new one
@@ -120,6 +121,8 @@ _LEFT_PENALTY = 0.15
 # a peer within this many zone contacts (2 hw + d_safe, infinity norm) that covers the straight
 # way counts as pushed along: two zones, about what a vehicle flies in one 2-s horizon
 _PUSH_REACH = 2.0
+# ... and any peer at most this far beyond zone contact, whether slow or not
+_PUSH_GAP_M = 1.0
 # ... while its slot error shrinks slower than this [m/s] (about a third of the speed bound)
 _SLOW_M_S = 0.5
 
@@ -190,6 +193,7 @@ class DeadlockRecovery:
         self._cooldown_until = -np.inf
         self._wp: np.ndarray | None = None
         self._detouring = False  # a solo detour runs (see _solo_detour)
+        self._detour_strict = False  # ... started by a held-up meeting
         self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
 
     # ------------------------------------------------------------------------------ helpers
@@ -488,21 +492,35 @@ class DeadlockRecovery:
         once instead of waiting for an episode whose turns are all someone else's."""
         own = self.own_id
         h = self._hist.get(own)
-        others = self._others(own, (), pos)
+        # a peer whose zone covers the own goal is no blocker (the vehicle waits next to it)
+        # unless a held-up meeting started the detour: then only a peer settled in its slot is
+        # (head-on, the peer is in the goal's zone only until it has passed)
+        others = self._others(own, (), pos, strict=True)
+        lenient = [(q, True) for q, _ in others]
         goal = self.goal(own, t_s)
-        if not (
-            self._detouring
-            or (h is not None and self._stalled(h, t_s))
-            or (self._slow(h, t_s) and self._pushing(pos[own], goal, self._held_up(t_s, pos)))
-        ):
-            return d
         if not self._detouring:
+            self._detour_strict = False
+            if (h is not None and self._stalled(h, t_s)) or self._pushing(
+                pos[own], goal, lenient, 1.0
+            ):
+                self._detouring = True
+            elif (
+                h is not None
+                and t_s - h[0][0] >= self.cfg.window_s - 1e-9
+                and h[-1][1] > 2 * self.hw + self.d_safe  # the slot is beyond the peer's zone
+                and self._slow(h, t_s)
+                and self._pushing(pos[own], goal, self._held_up(t_s, pos), _PUSH_REACH)
+            ):
+                self._detouring = self._detour_strict = True
+            else:
+                return d
             self._detour_hist.clear()
-        wp = self.waypoint(pos[own], goal, [], others)
+        blockers = others if self._detour_strict else lenient
+        wp = self.waypoint(pos[own], goal, [], blockers)
         self._detouring = wp is not None
         if wp is None:
             return d
-        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], others)))
+        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], blockers)))
         return RecoveryDirective(Directive.NORMAL, d.episode, d.order, waypoint_m=wp)
 
     def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
@@ -580,14 +598,15 @@ class DeadlockRecovery:
         )
 
     def _slow(self, h: deque[tuple[float, float]] | None, t_s: float) -> bool:
-        """The slot error dropped by less than ``_SLOW_M_S`` m/s over the last second: the
-        vehicle is held up (a vehicle on its way at speed is left alone; that kept the paper
-        preset's crossings unchanged)."""
-        if not h or t_s - h[0][0] < 1.0 - 1e-9:
+        """The slot error dropped by less than ``_SLOW_M_S`` m/s over the last half window:
+        the vehicle is held up (a vehicle on its way at speed, or slowed for a moment, is left
+        alone; that kept the paper preset's crossings unchanged)."""
+        span = 0.5 * self.cfg.window_s
+        if not h or t_s - h[0][0] < span - 1e-9:
             return False
         old = None
         for tt, e in h:
-            if tt > t_s - 1.0 + 1e-9:
+            if tt > t_s - span + 1e-9:
                 break
             old = (tt, e)
         if old is None:
@@ -595,27 +614,32 @@ class DeadlockRecovery:
         return (old[1] - h[-1][1]) < _SLOW_M_S * (t_s - old[0])
 
     def _held_up(self, t_s: float, pos: Mapping[int, np.ndarray]) -> list[tuple[np.ndarray, bool]]:
-        """The peers near the own vehicle that are slow themselves (in their slot, stopped, or
-        pushed along): only such a peer makes the own vehicle push. A peer on its way at speed
-        will be gone (the paper preset's crossings at the start)."""
+        """The peers near the own vehicle that are settled in their slot or stalled (no
+        progress over a window: stopped, or pushed along): only such a peer makes the own
+        vehicle push. A peer on its way will be gone (the paper preset's crossings)."""
         p = pos[self.own_id]
         out = []
         for v, q in sorted(pos.items()):
             if v == self.own_id or np.linalg.norm(q - p) > self.d_min:
                 continue
             h = self._hist.get(v)
-            if self._slow(h, t_s):
-                out.append((q, bool(h) and h[-1][1] <= self.cfg.in_slot_m))
+            settled = bool(h) and h[-1][1] <= self.cfg.in_slot_m
+            if settled or (h is not None and self._stalled(h, t_s)):
+                out.append((q, settled))
         return out
 
     def _pushing(
-        self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        others: list[tuple[np.ndarray, bool]],
+        reach: float,
     ) -> bool:
-        """Whether a peer near the vehicle (within two zone contacts) covers its straight way
-        to the goal. The 1-norm cost of the short horizon then has its minimum behind the
-        peer, and the vehicle pushes it along (its slot error still shrinks, slowly, so no
-        stall is seen): the column case."""
-        near = _PUSH_REACH * (2 * self.hw + self.d_safe)
+        """Whether a peer near the vehicle (within ``reach`` zone contacts, plus
+        ``_PUSH_GAP_M`` for one) covers its straight way to the goal. The 1-norm cost of the
+        short horizon then has its minimum behind the peer, and the vehicle pushes it along
+        (its slot error still shrinks, slowly, so no stall is seen): the column case."""
+        near = reach * (2 * self.hw + self.d_safe) + (_PUSH_GAP_M if reach <= 1.0 else 0.0)
         p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
         for q, settled in others:
             q2 = np.asarray(q[:2], float)
@@ -630,11 +654,15 @@ class DeadlockRecovery:
         return False
 
     def _others(
-        self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]
+        self,
+        mover: int,
+        holding: tuple[int, ...],
+        pos: Mapping[int, np.ndarray],
+        strict: bool = False,
     ) -> list[tuple[np.ndarray, bool]]:
         """The peers near the mover (within d_min) that do not hold for it, as (position,
-        settled in its slot) pairs: their zones are in the mover's way as much as a holder's
-        (the column case)."""
+        exempt when covering the goal) pairs: their zones are in the mover's way as much as a
+        holder's (the column case). ``strict``: only a peer settled in its slot is exempt."""
         p = pos[mover]
         out = []
         for v, q in sorted(pos.items()):
@@ -642,7 +670,7 @@ class DeadlockRecovery:
                 continue
             h = self._hist.get(v)
             settled = bool(h) and h[-1][1] <= self.cfg.in_slot_m
-            out.append((q, settled))
+            out.append((q, settled or not strict))
         return out
 
     def _next_turn(self, t_s: float) -> None:
