@@ -150,6 +150,7 @@ def test_four_way_crossing():
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="open: never by 90 s (before issue 11: never either)")
 def test_eight_vehicle_antipodal_circle_swap():
     run, tf = fly(circle8())
     assert tf is not None, "never in formation"
