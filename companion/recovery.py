@@ -33,15 +33,15 @@ makes it work while the formation moves:
   the formation. A way whose first corner is on the left of the line to the goal counts 15 %
   longer, so two vehicles that meet head-on, or four at a crossing, all pass on their right
   instead of choosing the same side by symmetry.
-* **Solo detours.** A vehicle that nobody holds for gets the same detour, at once, when its own
-  error stalls or when a peer within two zone contacts covers its straight way (it would push
-  it along: the column case, where the error still shrinks slowly and no stall is seen). It
-  keeps the detour until its straight way is free, and starts no episode of its own while the
-  detour's way length still shrinks (by ``progress_m`` per window). A peer at zone contact
-  (plus 1 m) always counts; one within two zone contacts only when it is settled in its slot
-  or stalled and the vehicle itself is slow (its error shrinks by less than 0.5 m/s over half
-  a window): vehicles on their way are left alone. This is what frees an
-  "episode of one" (a vehicle stuck at an obstacle, or behind a peer that is not stuck).
+* **Solo detours.** A vehicle that nobody holds for gets the same detour, at once, when the
+  zone of a peer right next to it (zone contact plus 1 m) covers its straight way: it would
+  push that peer along (the column case, where its error still shrinks slowly and no stall is
+  seen, and the peer is not stuck either, so no episode would ever start). It keeps the
+  detour until its straight way is free, and starts no episode of its own while the detour's
+  way length still shrinks; it gives the detour up (for a window) when that way length did
+  not shrink by ``progress_m`` over a window. Wider triggers (a stalled error, a slow vehicle
+  within two zones of a stalled peer) did the four-way crossing in 21 s but slowed the paper
+  preset (28-31 s) or sent vehicles of its emergency variant chasing each other's corners.
 
 **Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
 latest and an episode has at most as many turns as members, so every episode ends; a new one
@@ -118,13 +118,8 @@ _NORMAL = RecoveryDirective(Directive.NORMAL)
 _OBSTACLE_INSIDE_TOL_M = 0.25
 # right-hand rule: a way round on the left counts this much longer (see waypoint)
 _LEFT_PENALTY = 0.15
-# a peer within this many zone contacts (2 hw + d_safe, infinity norm) that covers the straight
-# way counts as pushed along: two zones, about what a vehicle flies in one 2-s horizon
-_PUSH_REACH = 2.0
-# ... and any peer at most this far beyond zone contact, whether slow or not
+# a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
 _PUSH_GAP_M = 1.0
-# ... while its slot error shrinks slower than this [m/s] (about a third of the speed bound)
-_SLOW_M_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -193,7 +188,7 @@ class DeadlockRecovery:
         self._cooldown_until = -np.inf
         self._wp: np.ndarray | None = None
         self._detouring = False  # a solo detour runs (see _solo_detour)
-        self._detour_strict = False  # ... started by a held-up meeting
+        self._solo_cooldown_until = -np.inf  # no solo detour before (one gave up)
         self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
 
     # ------------------------------------------------------------------------------ helpers
@@ -245,9 +240,9 @@ class DeadlockRecovery:
         g2: np.ndarray | None = None,
     ) -> list[tuple]:
         """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
-        of the other peers near it (``others``: (position, settled in its slot) pairs; they need
-        not hold to be in the way; a vehicle
-        behind another in a column must go round it, not push it) and the enlarged obstacles.
+        of the other peers near it (``others``: (position, exempt) pairs, see :meth:`_others`;
+        they need not hold to be in the way; a vehicle behind another in a column must go
+        round it, not push it) and the enlarged obstacles.
         A zone the mover is already in shrinks to the hard 2 hw, or is left out if the mover is
         inside that too (an overlapping start: P_i(t) pushes it out). An obstacle's margin is
         only left out when the mover is well inside it: P_i(t) keeps the mover out of it up to
@@ -263,10 +258,10 @@ class DeadlockRecovery:
                 if not inside(p2, lo, hi):
                     boxes.append((lo, hi))
                     break
-        for h, settled in others:  # nominal peers: their hard zone, unless that covers the
-            # own goal while the peer is settled in its slot (it will not move out of the way)
+        for h, exempt in others:  # nominal peers: their hard zone, unless that covers the
+            # own goal (the vehicle waits next to it)
             lo, hi = h[:2] - 2 * self.hw, h[:2] + 2 * self.hw
-            if inside(p2, lo, hi) or (settled and g2 is not None and inside(g2, lo, hi)):
+            if inside(p2, lo, hi) or (exempt and g2 is not None and inside(g2, lo, hi)):
                 continue
             boxes.append((lo, hi))
         tol = _OBSTACLE_INSIDE_TOL_M
@@ -485,42 +480,30 @@ class DeadlockRecovery:
     def _solo_detour(
         self, t_s: float, pos: Mapping[int, np.ndarray], d: RecoveryDirective
     ) -> RecoveryDirective:
-        """A vehicle not held by an episode whose own slot error has stalled (released early
-        in an episode, or in the cool-down after one) aims at the next corner of its way round
-        the obstacles and the peers near it, until that way is straight. This needs nobody
-        else: a vehicle stuck alone at an obstacle or behind a peer in a column gets going at
-        once instead of waiting for an episode whose turns are all someone else's."""
+        """A vehicle not held by an episode whose straight way to its slot is covered by the
+        zone of a peer right next to it (it would push it along: the column case) aims at the
+        next corner of its way round the obstacles and the peers near it, until that way is
+        straight. This needs nobody else: a vehicle behind a peer that is not stuck itself
+        gets going at once instead of waiting for an episode that would never start."""
         own = self.own_id
-        h = self._hist.get(own)
-        # a peer whose zone covers the own goal is no blocker (the vehicle waits next to it)
-        # unless a held-up meeting started the detour: then only a peer settled in its slot is
-        # (head-on, the peer is in the goal's zone only until it has passed)
-        others = self._others(own, (), pos, strict=True)
-        lenient = [(q, True) for q, _ in others]
+        others = self._others(own, (), pos)
         goal = self.goal(own, t_s)
+        if self._detouring and self._stalled(self._detour_hist, t_s):
+            # the detour's way did not shorten over a window (peers detouring round each other
+            # can chase each other's corners): give it up, and leave it to the episodes
+            self._detouring = False
+            self._solo_cooldown_until = t_s + self.cfg.window_s
+        if t_s < self._solo_cooldown_until:
+            return d
         if not self._detouring:
-            self._detour_strict = False
-            if (h is not None and self._stalled(h, t_s)) or self._pushing(
-                pos[own], goal, lenient, 1.0
-            ):
-                self._detouring = True
-            elif (
-                h is not None
-                and t_s - h[0][0] >= self.cfg.window_s - 1e-9
-                and h[-1][1] > 2 * self.hw + self.d_safe  # the slot is beyond the peer's zone
-                and self._slow(h, t_s)
-                and self._pushing(pos[own], goal, self._held_up(t_s, pos), _PUSH_REACH)
-            ):
-                self._detouring = self._detour_strict = True
-            else:
+            if not self._pushing(pos[own], goal, others):
                 return d
             self._detour_hist.clear()
-        blockers = others if self._detour_strict else lenient
-        wp = self.waypoint(pos[own], goal, [], blockers)
+        wp = self.waypoint(pos[own], goal, [], others)
         self._detouring = wp is not None
         if wp is None:
             return d
-        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], blockers)))
+        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], others)))
         return RecoveryDirective(Directive.NORMAL, d.episode, d.order, waypoint_m=wp)
 
     def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
@@ -597,81 +580,41 @@ class DeadlockRecovery:
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
 
-    def _slow(self, h: deque[tuple[float, float]] | None, t_s: float) -> bool:
-        """The slot error dropped by less than ``_SLOW_M_S`` m/s over the last half window:
-        the vehicle is held up (a vehicle on its way at speed, or slowed for a moment, is left
-        alone; that kept the paper preset's crossings unchanged)."""
-        span = 0.5 * self.cfg.window_s
-        if not h or t_s - h[0][0] < span - 1e-9:
-            return False
-        old = None
-        for tt, e in h:
-            if tt > t_s - span + 1e-9:
-                break
-            old = (tt, e)
-        if old is None:
-            return False
-        return (old[1] - h[-1][1]) < _SLOW_M_S * (t_s - old[0])
-
-    def _held_up(self, t_s: float, pos: Mapping[int, np.ndarray]) -> list[tuple[np.ndarray, bool]]:
-        """The peers near the own vehicle that are settled in their slot or stalled (no
-        progress over a window: stopped, or pushed along): only such a peer makes the own
-        vehicle push. A peer on its way will be gone (the paper preset's crossings)."""
-        p = pos[self.own_id]
-        out = []
-        for v, q in sorted(pos.items()):
-            if v == self.own_id or np.linalg.norm(q - p) > self.d_min:
-                continue
-            h = self._hist.get(v)
-            settled = bool(h) and h[-1][1] <= self.cfg.in_slot_m
-            if settled or (h is not None and self._stalled(h, t_s)):
-                out.append((q, settled))
-        return out
-
     def _pushing(
-        self,
-        p: np.ndarray,
-        goal: np.ndarray,
-        others: list[tuple[np.ndarray, bool]],
-        reach: float,
+        self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
     ) -> bool:
-        """Whether a peer near the vehicle (within ``reach`` zone contacts, plus
-        ``_PUSH_GAP_M`` for one) covers its straight way to the goal. The 1-norm cost of the
+        """Whether a peer right next to the vehicle (zone contact plus ``_PUSH_GAP_M``, infinity
+        norm) covers its straight way to the goal. The 1-norm cost of the
         short horizon then has its minimum behind the peer, and the vehicle pushes it along
         (its slot error still shrinks, slowly, so no stall is seen): the column case."""
-        near = reach * (2 * self.hw + self.d_safe) + (_PUSH_GAP_M if reach <= 1.0 else 0.0)
+        near = 2 * self.hw + self.d_safe + _PUSH_GAP_M
         p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
-        for q, settled in others:
+        for q, exempt in others:
             q2 = np.asarray(q[:2], float)
             if np.max(np.abs(q2 - p2)) > near:
                 continue
             lo, hi = q2 - 2 * self.hw, q2 + 2 * self.hw
-            if settled and np.all(g2 > lo) and np.all(g2 < hi):
-                continue  # the goal is in a settled peer's zone: going round does not help
+            if exempt and np.all(g2 > lo) and np.all(g2 < hi):
+                continue  # the goal is in the peer's zone: going round does not help
             tol = _OBSTACLE_INSIDE_TOL_M
             if segment_hits_box(p2, g2, lo + tol, hi - tol):
                 return True
         return False
 
     def _others(
-        self,
-        mover: int,
-        holding: tuple[int, ...],
-        pos: Mapping[int, np.ndarray],
-        strict: bool = False,
+        self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]
     ) -> list[tuple[np.ndarray, bool]]:
         """The peers near the mover (within d_min) that do not hold for it, as (position,
-        exempt when covering the goal) pairs: their zones are in the mover's way as much as a
-        holder's (the column case). ``strict``: only a peer settled in its slot is exempt."""
+        exempt when its zone covers the goal) pairs: their zones are in the mover's way as much
+        as a holder's (the column case), but a peer next to the goal is waited for, not gone
+        round (P_i(t) sorts that out; a detour there made the paper preset's vehicles take
+        long ways round their neighbours)."""
         p = pos[mover]
-        out = []
-        for v, q in sorted(pos.items()):
-            if v == mover or v in holding or np.linalg.norm(q - p) > self.d_min:
-                continue
-            h = self._hist.get(v)
-            settled = bool(h) and h[-1][1] <= self.cfg.in_slot_m
-            out.append((q, settled or not strict))
-        return out
+        return [
+            (q, True)
+            for v, q in sorted(pos.items())
+            if v != mover and v not in holding and np.linalg.norm(q - p) <= self.d_min
+        ]
 
     def _next_turn(self, t_s: float) -> None:
         self._turn += 1
