@@ -158,7 +158,9 @@ def test_eight_vehicle_antipodal_circle_swap():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="open: never by 60 s (45 s with an earlier variant)")
+@pytest.mark.xfail(
+    strict=True, reason="open: never by 60 s (45 s by a variant that hurt the preset)"
+)
 def test_paper_preset_with_vehicle_2_starting_0_3_m_west():
     # before: vehicle 3 ended up behind vehicle 2 in one column and pushed it (never)
     run, tf = fly(preset_west())
@@ -166,8 +168,7 @@ def test_paper_preset_with_vehicle_2_starting_0_3_m_west():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="open: never by 80 s (54-77 s with other variants)")
 def test_formation_change_round_an_obstacle_between_the_rows():
-    # before: never by 80 s
+    # before: never by 80 s (8-12 emergency events on the way)
     run, tf = fly(rows_round_obstacle())
     assert tf is not None, "never in formation"
