@@ -9,10 +9,11 @@ the solver time limit lifted, so that the figures do not depend on how busy the 
 Per team size: completion rate (formation reached and held), time to formation p50 / p95 and
 its ratio to a lower bound, recovery episodes per run, collisions. The lower bound of a run is
 the largest over its vehicles of the straight-line time to the slot at the nominal limits:
-from rest-or-initial velocity, accelerate at ``a_er / alpha`` to ``v_er / beta`` and fly the
-distance between the start and the moving slot (the slot's motion is folded in by solving for
-the interception time). Nothing can be faster; a ratio of 1 is out of reach of any planner
-that has to go round others.
+accelerate at ``a_er / alpha`` to ``v_er / beta``, plus the initial speed all the way, over the
+distance between the start and the moving slot (the earliest interception time, by
+bisection). Nothing can be faster (Xi_v (7) caps the speed lower still, 1.49 m/s per axis on
+the preset against 2.03 m/s nominal); a ratio of 1 is out of reach of any planner that has to
+go round others.
 
 Seeds: campaign seed 1111 (6), 1212 (12), 2020 (20); run k uses the generator of
 ``tools.montecarlo_cmd.run_seed_sequence(seed, k)``.
@@ -85,13 +86,12 @@ def lower_bound_s(s) -> float:
         p0 = v.position_m[:n]
         slot = r0 + s.formation.slots_m[k][:n]
 
-        def reach(t, p0=p0, slot=slot):
-            # farthest a vehicle gets in t from rest at the limits (the initial speed only helps
-            # along its direction; ignored, which keeps the bound a lower bound only for starts
-            # near rest, so the initial speed is credited in full below)
+        def reach(t):
+            # farthest a vehicle gets in t from rest at the nominal limits (2), (3)
             ta = v_max / a_max
             return 0.5 * a_max * t * t if t <= ta else 0.5 * a_max * ta * ta + v_max * (t - ta)
 
+        # the initial speed is credited in full on top (more reach: still a lower bound)
         v0 = float(np.linalg.norm(v.velocity_m_s[:n]))
         lo, hi = 0.0, 1e4
         for _ in range(60):  # bisection: earliest t with reach(t) + v0 t >= |slot(t) - p0|
@@ -154,8 +154,8 @@ def summarize_rows(rows: list[dict]) -> dict:
 
 
 def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> dict:
-    """Fly ``runs[n]`` scenarios per team size (default 12 / 6 / 3; ``quick``: 3 / 1 / 0)."""
-    runs = runs or ({6: 3, 12: 1, 20: 0} if quick else {6: 12, 12: 6, 20: 3})
+    """Fly ``runs[n]`` scenarios per team size (default 12 / 5 / 3; ``quick``: 3 / 1 / 0)."""
+    runs = runs or ({6: 3, 12: 1, 20: 0} if quick else {6: 12, 12: 5, 20: 3})
     out: dict = {"duration_s": DURATION_S, "seeds": SEEDS, "sizes": {}}
     table = [
         "| vehicles | runs | completion | formation p50 / p95 | ratio to bound p50 / p95 "
