@@ -393,7 +393,7 @@ class VehicleScheme:
         # in a moving formation solves its own P_i(t) and stays a neighbour
         moving = bool(np.any(self.scenario.formation.reference_velocity_m_s[:n] != 0.0))
         held = [p for p in usable if p.id in holders and (p.emergency or not moving)]
-        usable = [p for p in usable if p not in held]
+        usable = [p for p in usable if p.id not in {q.id for q in held}]
         positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
         rhc = self.scenario.rhc
         rows = select_neighbours(
