@@ -1,10 +1,12 @@
-"""Dead-lock detection and recovery (Section IV, behaviours ii and iii).
+"""Dead-lock detection and recovery (Section IV, behaviours ii and iii; issue 11).
 
 The decentralized scheme can stall: all vehicles in emergency (ii), or some in emergency and the
 rest held back by the cost coupling (iii); with a short horizon a vehicle also stalls behind an
-obstacle or a stopped peer right on its way (a local minimum of P_i(t)). The paper's way out is a
-centralized recovery whose feasibility is guaranteed because "the vehicles could fly one after
-the other starting from the outside". This module implements exactly that rule, decentralized:
+obstacle or a peer right on its way (a local minimum of the 1-norm cost of P_i(t)), or pushes
+a peer along instead of passing it (the column case). The paper's way out is a centralized
+recovery whose feasibility is guaranteed because "the vehicles could fly one after the other
+starting from the outside". This module implements that rule, decentralized, and adds what
+makes it work while the formation moves:
 
 * **Detection.** Every vehicle keeps, for itself and every peer it hears, the slot error
   ``|p - (r(t) + s)|`` over time. A vehicle is *stuck* when its error is above
@@ -15,18 +17,60 @@ the other starting from the outside". This module implements exactly that rule, 
   the cluster's centroid, ties by id. Every member computes the same order from the same shared
   data (positions and slots), so no extra message is needed.
 * **Turns.** The vehicle whose turn it is proceeds (``MOVE``), the others after it hold
-  (``HOLD``: the emergency controller (4) around where they are, logic state 1, so that everybody
-  predicts them exactly by the ELSE branch of (16)); those before it are released (``NORMAL``).
-  A turn ends when the mover is in its slot, stops progressing, or times out; each member sees
-  that from the mover's broadcast positions.
-* **Detours.** The mover aims at its slot; when the straight way there crosses the zone of a
-  holding vehicle or an (enlarged) obstacle, it aims at the next corner of the shortest way round
-  them (a visibility graph over the box corners), which turns the local minimum of the short
-  horizon into a descent direction for the 1-norm cost of P_i(t).
+  (``HOLD``), those before it are released (``NORMAL``). A turn ends when the mover is in its
+  slot, stops progressing, or times out; each member sees that from the mover's broadcasts.
+* **Holding in the formation frame.** With a static reference a holder stops by its emergency
+  controller (4) around where it is (logic state 1, so everybody predicts it exactly by the
+  ELSE branch of (16), and the mover may plan against it as a static box). When the reference
+  moves, a holder stopped in the ground frame falls behind the formation by ``|v_r|`` per
+  second of the turn and the whole team waits for it afterwards. Then the holder keeps its
+  *place in the formation* instead: P_i(t) (every constraint, nominal logic state) aimed at
+  ``r(t) + (p_hold - r(t_hold))``. It stays an ordinary neighbour of everybody, predicted as
+  any nominal peer; no moving r_e is needed.
+* **Detours (right-hand rule).** The mover aims at its slot; when the straight way there crosses
+  the zone of a holder, of another peer near it, or an (enlarged) obstacle, it aims at the next
+  corner of the shortest way round them (a visibility graph over the box corners), moving with
+  the formation. A way whose first corner is on the left of the line to the goal counts 15 %
+  longer, so two vehicles that meet head-on, or four at a crossing, all pass on their right
+  instead of choosing the same side by symmetry.
+* **Solo detours.** A vehicle that nobody holds for gets the same detour, at once, when the
+  zone of a peer right next to it (zone contact plus 1 m) covers its straight way: it would
+  push that peer along (the column case, where its error still shrinks slowly and no stall is
+  seen, and the peer is not stuck either, so no episode would ever start). It keeps the
+  detour until its straight way is free, and starts no episode of its own while the detour's
+  way length still shrinks; it gives the detour up (for a window) when that way length did
+  not shrink by ``progress_m`` over a window. Wider triggers (a stalled error, a slow vehicle
+  within two zones of a stalled peer) did the four-way crossing in 21 s but slowed the paper
+  preset (28-31 s) or sent vehicles of its emergency variant chasing each other's corners.
 
-Safety never depends on this module: the mover still solves P_i(t) with every constraint, and
-falls back to its emergency stop when that is infeasible. Recovery only changes *targets* (and
-who holds), so a member that sees the order slightly differently costs time, not separation.
+**Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
+latest and an episode has at most as many turns as members, so every episode ends; a new one
+needs a fresh full window of no progress after a cool-down, so episodes cannot chain without
+a stall being shown again. A solo detour ends when the straight way is free, and it never
+holds anybody. (b) Within a turn, the holders keep their places (static, or fixed in the
+formation frame, which moves with the mover's reference too) and the obstacles do not move in
+the ground frame. Let L be the length of the mover's shortest way to its (reachable) goal
+round those boxes. The segment to the aimed corner is free of every box, so aiming at it the
+1-norm cost of P_i(t) has no minimum short of the corner: the short-horizon local minimum that
+the straight aim has behind a blocker is gone, and L decreases while P_i(t) is feasible and
+no non-holding neighbour is in that segment. The corner is kept while its way stays within
+10 % of the best, so L cannot oscillate between two equal ways. If L does not decrease by
+``progress_m`` over a window, the turn ends and the next member moves. (c) The outermost member
+of a cluster has the others on one side: its way out and round them exists whenever the free
+space round the cluster is connected with room for a zone (assumption: obstacles leave
+corridors of at least 2 hw + clearance). Once it is out, the cluster is smaller by one, which
+is the paper's "one after the other from the outside". (d) Symmetric meetings (head-on,
+crossings) are resolved before they dead-lock: every vehicle picks its right-hand way by the
+same rule from the same data, and right-hand ways of vehicles that meet from opposite sides
+lie on opposite sides of each other. What is not guaranteed: that a nominal neighbour that
+does not hold keeps out of the mover's segment (it plans its own P_i(t)); a run of such
+encounters can end turns by stall without progress. The benchmark (tools/bench_liveness.py,
+BENCHMARKS.md) measures how often that happens.
+
+Safety never depends on this module: every vehicle still solves P_i(t) with every constraint,
+and falls back to its emergency stop when that is infeasible. Recovery only changes *targets*
+(and who holds), so a member that sees the order slightly differently costs time, not
+separation.
 
 Pure: positions and times in, a directive out.
 """
@@ -55,8 +99,9 @@ class Directive(enum.Enum):
 class RecoveryDirective:
     """What the scheme should do this step.
 
-    ``waypoint_m`` (n_axes,) is set for MOVE when a detour is needed (else the slot is the aim);
-    ``hold_pos_m`` (n_axes,) for HOLD.
+    ``waypoint_m`` (n_axes,) re-aims P_i(t) (a detour corner for MOVE or a solo detour, the
+    place in the moving formation for HOLD); ``hold_pos_m`` (n_axes,) for a HOLD by the
+    emergency controller (static reference).
     """
 
     kind: Directive
@@ -68,6 +113,13 @@ class RecoveryDirective:
 
 
 _NORMAL = RecoveryDirective(Directive.NORMAL)
+# a mover this far inside an obstacle's margin is really in it (the margin is left out of its
+# detour); less is the rounding of P_i(t)'s own obstacle rows
+_OBSTACLE_INSIDE_TOL_M = 0.25
+# right-hand rule: a way round on the left counts this much longer (see waypoint)
+_LEFT_PENALTY = 0.15
+# a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
+_PUSH_GAP_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -135,6 +187,9 @@ class DeadlockRecovery:
         self._hold_pos: np.ndarray | None = None
         self._cooldown_until = -np.inf
         self._wp: np.ndarray | None = None
+        self._detouring = False  # a solo detour runs (see _solo_detour)
+        self._solo_cooldown_until = -np.inf  # no solo detour before (one gave up)
+        self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -177,10 +232,21 @@ class DeadlockRecovery:
             sorted(members, key=lambda m: (-round(float(np.linalg.norm(pos[m] - c)), 6), m))
         )
 
-    def _blockers(self, p2: np.ndarray, holders: list[np.ndarray]) -> list[tuple]:
-        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe) and the
-        enlarged obstacles. A zone the mover is already in shrinks to the hard 2 hw, or is left
-        out if the mover is inside that too (an overlapping start: P_i(t) pushes it out)."""
+    def _blockers(
+        self,
+        p2: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[tuple[np.ndarray, bool]] = (),
+        g2: np.ndarray | None = None,
+    ) -> list[tuple]:
+        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
+        of the other peers near it (``others``: (position, exempt) pairs, see :meth:`_others`;
+        they need not hold to be in the way; a vehicle behind another in a column must go
+        round it, not push it) and the enlarged obstacles.
+        A zone the mover is already in shrinks to the hard 2 hw, or is left out if the mover is
+        inside that too (an overlapping start: P_i(t) pushes it out). An obstacle's margin is
+        only left out when the mover is well inside it: P_i(t) keeps the mover out of it up to
+        rounding, so a mover pressed against it is outside."""
 
         def inside(q, lo, hi):
             return bool(np.all(q > lo) and np.all(q < hi))
@@ -192,9 +258,16 @@ class DeadlockRecovery:
                 if not inside(p2, lo, hi):
                     boxes.append((lo, hi))
                     break
+        for h, exempt in others:  # nominal peers: their hard zone, unless that covers the
+            # own goal (the vehicle waits next to it)
+            lo, hi = h[:2] - 2 * self.hw, h[:2] + 2 * self.hw
+            if inside(p2, lo, hi) or (exempt and g2 is not None and inside(g2, lo, hi)):
+                continue
+            boxes.append((lo, hi))
+        tol = _OBSTACLE_INSIDE_TOL_M
         for ob in self.obstacles:
             lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
-            if not inside(p2, lo, hi):
+            if not inside(p2, lo + tol, hi - tol):
                 boxes.append((lo, hi))
         return boxes
 
@@ -220,7 +293,13 @@ class DeadlockRecovery:
             return None
         return min(cands, key=lambda q: (float(np.linalg.norm(q - g2)), tuple(q)))
 
-    def _ways(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]):
+    def _ways(
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[tuple[np.ndarray, bool]] = (),
+    ):
         """Shortest ways to the (reachable) goal around the blockers, by Dijkstra from the goal
         over a visibility graph of the box corners (outset by the clearance).
 
@@ -228,13 +307,14 @@ class DeadlockRecovery:
         ``dist[k]`` is the length of the best way from node k to g2, ``prev[k]`` its next node.
         None if the goal cannot be reached at all (covered, with no free point near it)."""
         p2 = np.asarray(p[:2], float)
-        boxes = self._blockers(p2, holders)
+        boxes = self._blockers(p2, holders, others, np.asarray(goal[:2], float))
         g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
         if g2 is None:
             return None
 
         def visible(a: np.ndarray, b: np.ndarray) -> bool:
-            shrink = 1e-6
+            # a mover pressed against a box (within the rounding of P_i(t)) still sees past it
+            shrink = _OBSTACLE_INSIDE_TOL_M
             return not any(segment_hits_box(a, b, lo + shrink, hi - shrink) for lo, hi in boxes)
 
         c = self.cfg.clearance_m
@@ -263,11 +343,17 @@ class DeadlockRecovery:
                         dist[j], prev[j] = alt, k
         return nodes, dist, prev, g2, visible
 
-    def way_length(self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]) -> float:
+    def way_length(
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[tuple[np.ndarray, bool]] = (),
+    ) -> float:
         """Length of the shortest way p -> goal round the holders and obstacles [m] (to the
         nearest free point, plus the rest in a straight line, when the goal is covered). This
         is how a mover's progress is judged: going round a blocker is progress."""
-        ways = self._ways(p, goal, holders)
+        ways = self._ways(p, goal, holders, others)
         straight = float(np.linalg.norm(np.asarray(goal[:2]) - np.asarray(p[:2])))
         if ways is None or not np.isfinite(ways[1][0]):
             return straight
@@ -275,26 +361,47 @@ class DeadlockRecovery:
         return float(ways[1][0]) + float(np.linalg.norm(np.asarray(goal[:2]) - g2))
 
     def waypoint(
-        self, p: np.ndarray, goal: np.ndarray, holders: list[np.ndarray]
+        self,
+        p: np.ndarray,
+        goal: np.ndarray,
+        holders: list[np.ndarray],
+        others: list[tuple[np.ndarray, bool]] = (),
     ) -> np.ndarray | None:
         """Next corner of the shortest way p -> goal round the blockers (:meth:`_ways`), or None
-        if the way is straight. The previous corner is kept while it stays visible and its way
-        is within 10 % of the best, so that the mover does not hesitate between two equally
-        short ways round. A goal covered by a holder's zone is replaced by the nearest point
-        outside it (the mover waits there until the holder's own turn)."""
+        if the way is straight.
+
+        Right-hand rule: a way whose first corner is on the left of the line p -> goal counts
+        ``_LEFT_PENALTY`` longer. Two vehicles that meet head-on both pass on their right, on
+        opposite sides of each other, instead of choosing the same side by symmetry; a
+        vehicle behind another passes it on the right. The previous corner is kept while it
+        stays visible and its way is within 10 % of the best, so that the mover does not
+        hesitate between two equally short ways round. A goal covered by a blocker's zone is
+        replaced by the nearest point outside it (the mover waits there)."""
         n = p.shape[0]
-        ways = self._ways(p, goal, holders)
+        ways = self._ways(p, goal, holders, others)
         if ways is None or not np.isfinite(ways[1][0]):
             self._wp = None
             return None  # boxed in: aim straight, P_i(t) and the turn timeout handle it
         nodes, dist, prev, g2, visible = ways
         p2 = nodes[0]
+        d_goal = np.asarray(goal[:2], float) - p2
+
+        def cost(k: int) -> float:
+            c = float(np.linalg.norm(nodes[k] - p2)) + float(dist[k])
+            q = nodes[k] - p2
+            if k != 1 and d_goal[0] * q[1] - d_goal[1] * q[0] < 0:  # left of the way (NED)
+                c *= 1.0 + _LEFT_PENALTY
+            return c
+
+        cands = [k for k in range(1, len(nodes)) if np.isfinite(dist[k]) and visible(p2, nodes[k])]
         best = int(prev[0])
+        if cands:
+            best = min(cands, key=lambda k: (cost(k), k))
         if self._wp is not None and visible(p2, self._wp):
             k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
-            if np.linalg.norm(nodes[k] - self._wp) < 1e-6:
-                keep = float(np.linalg.norm(p2 - self._wp)) + dist[k]
-                if keep <= 1.1 * dist[0] and np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m:
+            if np.linalg.norm(nodes[k] - self._wp) < 1e-6 and k in cands:
+                far = np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m
+                if far and cost(k) <= 1.1 * cost(best):
                     best = k
         if best == 1 and np.allclose(g2, goal[:2]):
             self._wp = None
@@ -344,6 +451,16 @@ class DeadlockRecovery:
             if vid not in pos:  # not heard of this step: its history is no longer continuous
                 del self._hist[vid]
 
+        if not self._order and self._detouring and not self._stalled(self._detour_hist, t_s):
+            # a solo detour that still shortens its way is not a dead-lock: no episode
+            d = _NORMAL
+        else:
+            d = self._episode_step(t_s, pos)
+        if d.kind is Directive.NORMAL:
+            d = self._solo_detour(t_s, pos, d)
+        return d
+
+    def _episode_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
         if self._order:
             self._merge_stuck(t_s, pos)
             return self._in_episode(t_s, pos)
@@ -359,6 +476,35 @@ class DeadlockRecovery:
         self._turn_hist.clear()
         self._hold_pos = None
         return self._in_episode(t_s, pos)
+
+    def _solo_detour(
+        self, t_s: float, pos: Mapping[int, np.ndarray], d: RecoveryDirective
+    ) -> RecoveryDirective:
+        """A vehicle not held by an episode whose straight way to its slot is covered by the
+        zone of a peer right next to it (it would push it along: the column case) aims at the
+        next corner of its way round the obstacles and the peers near it, until that way is
+        straight. This needs nobody else: a vehicle behind a peer that is not stuck itself
+        gets going at once instead of waiting for an episode that would never start."""
+        own = self.own_id
+        others = self._others(own, (), pos)
+        goal = self.goal(own, t_s)
+        if self._detouring and self._stalled(self._detour_hist, t_s):
+            # the detour's way did not shorten over a window (peers detouring round each other
+            # can chase each other's corners): give it up, and leave it to the episodes
+            self._detouring = False
+            self._solo_cooldown_until = t_s + self.cfg.window_s
+        if t_s < self._solo_cooldown_until:
+            return d
+        if not self._detouring:
+            if not self._pushing(pos[own], goal, others):
+                return d
+            self._detour_hist.clear()
+        wp = self.waypoint(pos[own], goal, [], others)
+        self._detouring = wp is not None
+        if wp is None:
+            return d
+        self._detour_hist.append((t_s, self.way_length(pos[own], goal, [], others)))
+        return RecoveryDirective(Directive.NORMAL, d.episode, d.order, waypoint_m=wp)
 
     def _merge_stuck(self, t_s: float, pos: Mapping[int, np.ndarray]) -> None:
         """Peers found stuck next to the cluster after the episode began join it, last.
@@ -391,8 +537,11 @@ class DeadlockRecovery:
             if mover not in pos:
                 self._next_turn(t_s)
                 continue
-            holding = [pos[v] for v in self._order[self._turn + 1 :] if v in pos]
-            err = self.way_length(pos[mover], self.goal(mover, t_s), holding)
+            later = self._order[self._turn + 1 :]
+            holding = [pos[v] for v in later if v in pos]
+            err = self.way_length(
+                pos[mover], self.goal(mover, t_s), holding, self._others(mover, later, pos)
+            )
             self._turn_hist.append((t_s, err))
             done = (
                 err <= self.cfg.in_slot_m
@@ -411,17 +560,61 @@ class DeadlockRecovery:
             self._hold_pos = None
             return RecoveryDirective(Directive.NORMAL, self.episodes, order)
         if rank > self._turn:
-            if self._hold_pos is None:
-                self._hold_pos = pos[self.own_id].copy()
-            return RecoveryDirective(
-                Directive.HOLD, self.episodes, order, hold_pos_m=self._hold_pos
-            )
+            if self._hold_pos is None:  # kept in the formation frame: r(t) + this
+                self._hold_pos = pos[self.own_id] - (self.r0 + self.rv * t_s)
+            here = self.r0 + self.rv * t_s + self._hold_pos
+            if np.any(self.rv != 0.0):
+                # the formation moves: hold the place in it (P_i(t) aimed there, with every
+                # constraint), not in the ground frame, which would leave the holder behind
+                return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
+            return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
         holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
-        wp = self.waypoint(pos[mover], self.goal(mover, t_s), [pos[v] for v in holding])
+        wp = self.waypoint(
+            pos[mover],
+            self.goal(mover, t_s),
+            [pos[v] for v in holding],
+            self._others(mover, holding, pos),
+        )
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _pushing(
+        self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
+    ) -> bool:
+        """Whether a peer right next to the vehicle (zone contact plus ``_PUSH_GAP_M``, infinity
+        norm) covers its straight way to the goal. The 1-norm cost of the
+        short horizon then has its minimum behind the peer, and the vehicle pushes it along
+        (its slot error still shrinks, slowly, so no stall is seen): the column case."""
+        near = 2 * self.hw + self.d_safe + _PUSH_GAP_M
+        p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
+        for q, exempt in others:
+            q2 = np.asarray(q[:2], float)
+            if np.max(np.abs(q2 - p2)) > near:
+                continue
+            lo, hi = q2 - 2 * self.hw, q2 + 2 * self.hw
+            if exempt and np.all(g2 > lo) and np.all(g2 < hi):
+                continue  # the goal is in the peer's zone: going round does not help
+            tol = _OBSTACLE_INSIDE_TOL_M
+            if segment_hits_box(p2, g2, lo + tol, hi - tol):
+                return True
+        return False
+
+    def _others(
+        self, mover: int, holding: tuple[int, ...], pos: Mapping[int, np.ndarray]
+    ) -> list[tuple[np.ndarray, bool]]:
+        """The peers near the mover (within d_min) that do not hold for it, as (position,
+        exempt when its zone covers the goal) pairs: their zones are in the mover's way as much
+        as a holder's (the column case), but a peer next to the goal is waited for, not gone
+        round (P_i(t) sorts that out; a detour there made the paper preset's vehicles take
+        long ways round their neighbours)."""
+        p = pos[mover]
+        return [
+            (q, True)
+            for v, q in sorted(pos.items())
+            if v != mover and v not in holding and np.linalg.norm(q - p) <= self.d_min
+        ]
 
     def _next_turn(self, t_s: float) -> None:
         self._turn += 1

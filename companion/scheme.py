@@ -407,8 +407,11 @@ class VehicleScheme:
         n = self.n_axes
         usable = self._fresh(peers)
         stale = [p for p in peers if p.stale and np.all(np.isfinite(p.x[:n]))]
-        held = [p for p in usable if p.id in holders]
-        usable = [p for p in usable if p.id not in holders]
+        # a holder in emergency is a static box (it stops round r_e); one that holds its place
+        # in a moving formation solves its own P_i(t) and stays a neighbour
+        moving = bool(np.any(self.scenario.formation.reference_velocity_m_s[:n] != 0.0))
+        held = [p for p in usable if p.id in holders and (p.emergency or not moving)]
+        usable = [p for p in usable if p.id not in {q.id for q in held}]
         positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
         rhc = self.scenario.rhc
         rows = select_neighbours(
@@ -497,7 +500,7 @@ class VehicleScheme:
         if self.recovery is not None:
             fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
             directive = self.recovery.update(t_s, x[:n], fresh)
-            if directive.kind is Directive.HOLD:
+            if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 return self._hold(t_s, x, directive, ())
         inp, nbrs, stale = self.local_input(
             t_s,
@@ -569,7 +572,7 @@ class VehicleScheme:
         if self.recovery is not None:
             fresh = {p.id: p.x[:n] for p in self._fresh(peers)}
             directive = self.recovery.update(t_s, xh[:n], fresh)
-            if directive.kind is Directive.HOLD:
+            if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 self._z = None
                 res = self._hold(t_s, xh, directive, ())
                 res = replace(res, next_state=self.model.step(xh, res.u)[: 2 * n])
@@ -630,14 +633,17 @@ class VehicleScheme:
         )
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
-        """Aim P_i(t) at a waypoint: a static reference at ``wp`` with the own slot at 0 and the
-        neighbours' slots such that their aims (and the formation-keeping offsets) are unchanged."""
+        """Aim P_i(t) at a waypoint: a reference at ``wp`` moving with the formation (the corners
+        are those of peers that fly with it; a static wp made the mover stop there and fall
+        behind), the own slot at 0 and the neighbours' slots such that their aims (and the
+        formation-keeping offsets) are unchanged."""
         n = self.n_axes
-        goals = self._reference(t_s)[0][None, :] + inp.slot_neighbours_m
+        ref = self._reference(t_s)
+        goals = ref[0][None, :] + inp.slot_neighbours_m
         return replace(
             inp,
-            reference_m=np.tile(wp, (self.params.horizon + 1, 1)),
-            reference_velocity_m_s=np.zeros(n),
+            reference_m=wp[None, :n] + (ref - ref[0]),
+            reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
             slot_self_m=np.zeros(n),
             slot_neighbours_m=(goals - wp).reshape(len(nbrs), n),
         )
