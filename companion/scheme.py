@@ -187,6 +187,14 @@ def local_params(
     )
 
 
+def _failure_reason(res: LocalResult) -> StepReason:
+    """Why a solve of P_i(t) gave no plan (steps 3-4)."""
+    return {
+        SolveStatus.INFEASIBLE: StepReason.INFEASIBLE,
+        SolveStatus.TIMEOUT: StepReason.TIMEOUT,
+    }.get(res.status, StepReason.SOLVER_ERROR)
+
+
 class VehicleScheme:
     """Steps 1-5 of Section IV for vehicle ``index`` of ``scenario``.
 
@@ -536,29 +544,31 @@ class VehicleScheme:
             u = np.asarray(res.u0, dtype=float)
             next_pos = res.states_self[1][:n].copy()
         else:
-            reason = {
-                SolveStatus.INFEASIBLE: StepReason.INFEASIBLE,
-                SolveStatus.TIMEOUT: StepReason.TIMEOUT,
-            }.get(res.status, StepReason.SOLVER_ERROR)
+            reason = _failure_reason(res)
             if self.mode is Mode.NOMINAL:
                 log.info("vehicle %d: %s at t=%.2f s -> emergency stop", self.id, reason.value, t_s)
             self._enter_emergency(x)
             u = self._emergency_u(x)
             next_pos = self.design.model.step(x, u)[:n]
+        return self._solved(t_s, u, reason, res, next_pos, stale, directive)
+
+    def _solved(self, t_s, u, reason, res, next_pos, stale, directive, next_state=None):
+        """The StepResult of a step that solved P_i(t) (nominal or into an emergency)."""
         self.counters[reason] += 1
         return StepResult(
             t_s=t_s,
             u=u,
             mode=self.mode,
             reason=reason,
-            neighbours=nb_ids,
+            neighbours=self._prev_neighbours,  # this step's, set with the plan
             r_e_pos_m=None if self.r_e_pos_m is None else self.r_e_pos_m.copy(),
             plan=res,
             solve_time_s=res.stats.solve_time_s,
-            next_pos_m=next_pos,
+            next_pos_m=np.array(next_pos, dtype=float),
             stale_peers=tuple(p.id for p in stale),
             recovery="normal" if directive is None else directive.kind.value,
             recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
+            next_state=next_state,
         )
 
     def _step_robust(self, t_s: float, meas: np.ndarray, peers: Sequence[PeerInfo]) -> StepResult:
@@ -602,10 +612,7 @@ class VehicleScheme:
             self._z = np.array(res.states_self[1], dtype=float)
             nxt = self._z
         else:
-            reason = {
-                SolveStatus.INFEASIBLE: StepReason.INFEASIBLE,
-                SolveStatus.TIMEOUT: StepReason.TIMEOUT,
-            }.get(res.status, StepReason.SOLVER_ERROR)
+            reason = _failure_reason(res)
             if self.mode is Mode.NOMINAL:
                 log.info("vehicle %d: %s at t=%.2f s -> emergency stop", self.id, reason.value, t_s)
             self._enter_emergency(xh)
@@ -615,21 +622,8 @@ class VehicleScheme:
         a_er = self.scenario.limits.a_emergency_m_s2
         u = np.clip(u, -a_er, a_er)
         est.predict(u)
-        self.counters[reason] += 1
-        return StepResult(
-            t_s=t_s,
-            u=u,
-            mode=self.mode,
-            reason=reason,
-            neighbours=nb_ids,
-            r_e_pos_m=None if self.r_e_pos_m is None else self.r_e_pos_m.copy(),
-            plan=res,
-            solve_time_s=res.stats.solve_time_s,
-            next_pos_m=nxt[:n].copy(),
-            stale_peers=tuple(p.id for p in stale),
-            recovery="normal" if directive is None else directive.kind.value,
-            recovery_episodes=0 if self.recovery is None else self.recovery.episodes,
-            next_state=np.array(nxt, dtype=float),
+        return self._solved(
+            t_s, u, reason, res, nxt[:n], stale, directive, np.array(nxt, dtype=float)
         )
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
