@@ -111,11 +111,10 @@ def preflight(scenario: Scenario, design: SetsDesign) -> None:
             if np.all(p > ob.min_m[:n] - half) and np.all(p < ob.max_m[:n] + half):
                 problems.append(f"vehicle {v.id} starts inside obstacle {ob.name!r}")
         if robust.active:  # the robust (16c) rows, the vehicle starting at rest in its loop
-            rest = np.zeros(robust.xi_H.shape[1])
+            rest = np.zeros(robust.xi_H_half.shape[1])
             rest[:n] = v.velocity_m_s[:n]
-            ratio = float(np.max(robust.xi_H @ rest / robust.xi_h))
-            hv = robust.xi_H[:, 0]
-            bound = float(np.min(robust.xi_h[hv > 0] / hv[hv > 0]))  # nominal, at rest, axis 0
+            ratio = float(np.max(np.abs(robust.xi_H_half @ rest)))
+            bound = robust.nominal_speed_at_rest_m_s()
         else:
             ratio = float(np.max(design.xi_v.H @ v.velocity_m_s[:n] / design.xi_v.h))
             bound = float(design.xi_v.box_bound_m_s[0])

@@ -260,62 +260,6 @@ def _lqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
     return -np.linalg.solve(np.array([[R]]) + b.T @ P @ b, b.T @ P @ A).ravel()
 
 
-def _gust_system(A_cl: np.ndarray, G: np.ndarray, std: float, phi: float):
-    """``[e; w]+ = [[A_cl, G], [0, phi]] [e; w] + [0; s] xi``, ``xi ~ N(0, 1)``: the gust as a
-    first-order Gauss-Markov state with stationary standard deviation ``std``. With
-    ``phi = 0`` the gust is white (one draw per period) and the system is equivalent to
-    ``e+ = A_cl e + G w``."""
-    D = A_cl.shape[0]
-    Aa = np.zeros((D + 1, D + 1))
-    Aa[:D, :D] = A_cl
-    Aa[:D, D] = G
-    Aa[D, D] = phi
-    q = np.zeros(D + 1)
-    q[D] = std * math.sqrt(max(0.0, 1.0 - phi**2))
-    # a white gust acts in the same period it is drawn: start the state at its stationary law
-    return Aa, q
-
-
-def gust_std_series(
-    A_cl: np.ndarray, G: np.ndarray, C: np.ndarray, std: float, phi: float, steps: int
-) -> np.ndarray:
-    """Standard deviation of ``C e_k`` (k = 0..steps) from ``e_0 = 0`` under the gust, with the
-    gust itself stationary at k = 0.
-
-    Returns
-    -------
-    ndarray, shape (steps + 1, r)
-    """
-    C = np.atleast_2d(np.asarray(C, dtype=float))
-    D = A_cl.shape[0]
-    out = np.zeros((steps + 1, C.shape[0]))
-    if std <= 0.0:
-        return out
-    Aa, q = _gust_system(A_cl, G, std, phi)
-    X = np.zeros((D + 1, D + 1))
-    X[D, D] = std**2
-    Ca = np.hstack([C, np.zeros((C.shape[0], 1))])
-    for k in range(steps + 1):
-        out[k] = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Ca, X, Ca), 0.0, None))
-        X = Aa @ X @ Aa.T + np.outer(q, q)
-    return out
-
-
-def gust_std_stationary(
-    A_cl: np.ndarray, G: np.ndarray, C: np.ndarray, std: float, phi: float
-) -> np.ndarray:
-    """Stationary standard deviation of ``C e`` under the gust (the supremum over k)."""
-    from scipy.linalg import solve_discrete_lyapunov
-
-    C = np.atleast_2d(np.asarray(C, dtype=float))
-    if std <= 0.0:
-        return np.zeros(C.shape[0])
-    Aa, q = _gust_system(A_cl, G, std, phi)
-    X = solve_discrete_lyapunov(Aa, np.outer(q, q))
-    Ca = np.hstack([C, np.zeros((C.shape[0], 1))])
-    return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", Ca, X, Ca), 0.0, None))
-
-
 @dataclass(frozen=True)
 class TubeDesign:
     """Ancillary gain and tube of one axis (all axes alike).
@@ -337,11 +281,10 @@ class TubeDesign:
     zero: bool
 
 
-def _mismatch_map(ax: AxisModel) -> tuple[np.ndarray, np.ndarray]:
+def _mismatch_map(ax: AxisModel) -> np.ndarray:
     """``d_k = Md @ [z_v, zeta_extra..., v_k]``: belief step minus (1) on the nominal.
 
-    Returns the map (2, 1 + len(extra) + 1) for the (p, v) rows and the extra rows' own
-    update ``zeta_extra+ = Ae @ [z_p, z_v, zeta_extra] + Be u_ff`` (used by the scheme)."""
+    Returns the map (2, 1 + len(extra) + 1) for the (p, v) rows."""
     Ts = ax.period_s
     c = ax.inner.drag_per_s
     A, B = ax.A, ax.B
@@ -363,7 +306,7 @@ def _mismatch_map(ax: AxisModel) -> tuple[np.ndarray, np.ndarray]:
     # z_p never matters (translation invariance): drop it
     if np.any(np.abs(Md[:, 0]) > 1e-9):
         raise AssertionError("belief model is not translation invariant")
-    return Md[:, 1:], np.zeros(0)
+    return Md[:, 1:]
 
 
 def _measure_matrix(ax: AxisModel) -> np.ndarray:
@@ -497,7 +440,7 @@ def design_tube(
     if nominal_is_belief:
         mism = np.zeros(2)
     else:
-        Md, _ = _mismatch_map(ax)
+        Md = _mismatch_map(ax)
         # bounds of the mismatch's arguments: |z_v| <= v_max, nominal extras within the
         # command range (they hold past commands or their lagged value), |v| <= a_nom
         u_ff_max = a_nominal_m_s2 + ax.inner.drag_per_s * v_max_m_s

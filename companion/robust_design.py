@@ -37,7 +37,6 @@ from companion.robust import (
     AxisModel,
     Disturbances,
     InnerLoop,
-    RobustValidation,
     RobustXi,
     TubeDesign,
     axis_model,
@@ -65,9 +64,7 @@ class RobustDesign:
     tube: TubeDesign
     filt: FilterDesign
     xi: RobustXi
-    xi_H: np.ndarray
-    xi_h: np.ndarray
-    xi_H_half: np.ndarray  # one row of each +/- pair of xi_H (ranged rows in P_i(t))
+    xi_H_half: np.ndarray  # one row of each +/- pair: -1 <= H x <= 1 (ranged rows in P_i(t))
     v_nominal_m_s: float
     a_nominal_m_s2: float
     zone_half_width_m: float
@@ -78,6 +75,21 @@ class RobustDesign:
     @property
     def n_axes(self) -> int:
         return self.model.n_axes
+
+    @property
+    def xi_H(self) -> np.ndarray:
+        """(16c)(16d) as one-sided rows ``xi_H x <= xi_h`` (both halves of each pair)."""
+        return np.vstack([self.xi_H_half, -self.xi_H_half])
+
+    @property
+    def xi_h(self) -> np.ndarray:
+        return np.ones(2 * self.xi_H_half.shape[0])
+
+    def nominal_speed_at_rest_m_s(self, axis: int = 0) -> float:
+        """The largest nominal speed along ``axis`` the (16c) rows allow with every further
+        state at 0 (a vehicle cruising without acceleration)."""
+        hv = np.abs(self.xi_H_half[:, axis])
+        return float(np.min(1.0 / hv[hv > 0]))
 
     @property
     def filter_gain(self) -> np.ndarray | None:
@@ -243,10 +255,8 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         for _k in range(s.rhc.horizon + 1):
             peer_effect = max(peer_effect, float(np.abs(Ak[ax.P, list(ax.extra)]) @ ext))
             Ak = ax.A @ Ak
-    H = _expand_rows(H_ax, n, D)
-    h = np.tile(h_ax, n)
     H_half = _expand_rows(Gn, n, D)
-    for arr in (H, h, H_half, K_full):
+    for arr in (H_half, K_full):
         arr.setflags(write=False)
     active = not (inner.ideal and dist.zero)
     return RobustDesign(
@@ -260,8 +270,6 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         tube=tube,
         filt=filt,
         xi=xi,
-        xi_H=H,
-        xi_h=h,
         xi_H_half=H_half,
         v_nominal_m_s=v_nom,
         a_nominal_m_s2=a_plan,
@@ -292,10 +300,3 @@ def design_robust_cached(scenario: Scenario, design: SetsDesign) -> RobustDesign
     if hit is None:
         hit = _CACHE[key] = design_robust(s, design)
     return hit
-
-
-def validate_design(
-    rd: RobustDesign, scenario: Scenario, n_samples: int = 1000
-) -> RobustValidation:
-    """Shortcut for :meth:`RobustDesign.validate`."""
-    return rd.validate(scenario, n_samples=n_samples)

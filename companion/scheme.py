@@ -126,32 +126,32 @@ def local_params(
     design the belief model, the robust (16c)(16d) rows and the tightened boxes, zones and
     margins replace the paper's values; no hand-set margin is used then."""
     lim, rhc = scenario.limits, scenario.rhc
-    # a vehicle's emergency region plus its own size must stay clear of obstacles
-    obstacle_margin = lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m
+    common = dict(
+        horizon=rhc.horizon,
+        v_emergency_m_s=lim.v_emergency_m_s,
+        a_emergency_m_s2=lim.a_emergency_m_s2,
+        d_safe_m=rhc.d_safe_m,
+        rho=rhc.rho,
+        w_formation_keeping=rhc.w_formation_keeping,
+        w_formation_flying=rhc.w_formation_flying,
+        w_terminal=rhc.w_terminal,
+        w_input=rhc.w_input,
+        right_of_way=rhc.right_of_way,
+        right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
+        time_limit_s=rhc.time_limit_s,
+        mip_rel_gap=rhc.mip_rel_gap,
+    )
     if robust is not None and robust.active:
         return LocalProblemParams(
             model=robust.model,
-            horizon=rhc.horizon,
             v_nominal_m_s=robust.v_nominal_m_s,
             a_nominal_m_s2=robust.a_nominal_m_s2,
-            v_emergency_m_s=lim.v_emergency_m_s,
-            a_emergency_m_s2=lim.a_emergency_m_s2,
             xi_v_H=robust.xi_H_half,
             xi_v_h=np.ones(robust.xi_H_half.shape[0]),
             xi_v_symmetric=True,
             zone_half_width_m=robust.zone_half_width_m,
             obstacle_margin_m=robust.obstacle_margin_m,
-            d_safe_m=rhc.d_safe_m,
-            rho=rhc.rho,
-            w_formation_keeping=rhc.w_formation_keeping,
-            w_formation_flying=rhc.w_formation_flying,
-            w_terminal=rhc.w_terminal,
-            w_input=rhc.w_input,
             K_emergency=robust.K_emergency,
-            right_of_way=rhc.right_of_way,
-            right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
-            time_limit_s=rhc.time_limit_s,
-            mip_rel_gap=rhc.mip_rel_gap,
             # a neighbour's prediction may reach into an obstacle margin by what the link's
             # rounding and its unknown further states (predicted as 0) can hide; its own
             # P_j(t) keeps the exact row
@@ -159,31 +159,22 @@ def local_params(
                 rhc.neighbour_obstacle_tolerance_m + robust.peer_extra_effect_m,
                 robust.obstacle_margin_m,
             ),
+            **common,
         )
+    # a vehicle's emergency region plus its own size must stay clear of obstacles
+    obstacle_margin = lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m
     return LocalProblemParams(
         model=design.model,
-        horizon=rhc.horizon,
         v_nominal_m_s=lim.v_nominal_m_s,
         a_nominal_m_s2=lim.a_nominal_m_s2,
-        v_emergency_m_s=lim.v_emergency_m_s,
-        a_emergency_m_s2=lim.a_emergency_m_s2,
         xi_v_H=design.xi_v.H,
         xi_v_h=design.xi_v.h,
         zone_half_width_m=design.zone.half_width_m,
         obstacle_margin_m=obstacle_margin,
-        d_safe_m=rhc.d_safe_m,
-        rho=rhc.rho,
-        w_formation_keeping=rhc.w_formation_keeping,
-        w_formation_flying=rhc.w_formation_flying,
-        w_terminal=rhc.w_terminal,
-        w_input=rhc.w_input,
         K_emergency=design.controller.K,
-        right_of_way=rhc.right_of_way,
-        right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
-        time_limit_s=rhc.time_limit_s,
-        mip_rel_gap=rhc.mip_rel_gap,
         xi_v_plan_margin=rhc.xi_v_plan_margin,
         neighbour_obstacle_tolerance_m=min(rhc.neighbour_obstacle_tolerance_m, obstacle_margin),
+        **common,
     )
 
 

@@ -117,8 +117,6 @@ def nominal_speed_bound(name: str, emergency_box_ft: float | None = None) -> flo
     import dataclasses
     import math
 
-    import numpy as np
-
     from companion.robust_design import design_robust
     from companion.sets import SetComputationError, design_sets
 
@@ -130,8 +128,7 @@ def nominal_speed_bound(name: str, emergency_box_ft: float | None = None) -> flo
         rd = design_robust(s, design_sets(s))
     except SetComputationError:
         return math.nan
-    hv = rd.xi_H[:, 0]
-    return float(np.min(rd.xi_h[hv > 0] / hv[hv > 0]))
+    return rd.nominal_speed_at_rest_m_s()
 
 
 def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -304,7 +305,7 @@ def _human_robust(rd, val, err) -> str:
             f"  validation: {val.states} states x {val.sequences // max(val.states, 1)} "
             f"disturbance sequences x 200 steps: {val.violations} trajectories touched a limit, "
             f"{val.violation_rate:.2e} of the step checks (allowed "
-            f"{__import__('math').erfc(rd.kappa / 2**0.5):.2e}), worst ratio {val.worst:.3f}: "
+            f"{math.erfc(rd.kappa / math.sqrt(2.0)):.2e}), worst ratio {val.worst:.3f}: "
             + ("ok" if _robust_ok(val, rd) else "FAILED")
         )
     return "\n".join(lines)
