@@ -116,6 +116,10 @@ class BeliefConfig:
     velocity_noise_m_s: float = 0.0
     model_error_m_s2: float = 0.0
     kappa_sigma: float = 3.0
+    # drag law fed forward, c1 v + c2 |v_h| v_h at the velocity target, on every acceleration
+    # sent (companion/setpoints.py); the rest of the belief is the stack *with* it
+    drag_ff_per_s: float = 0.0
+    drag_ff_quad_per_m: float = 0.0
 
     @property
     def ideal(self) -> bool:
@@ -448,6 +452,10 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         "velocity_noise_m_s": _scaled(r.number("velocity_noise", None, nonneg=True), L),
         "model_error_m_s2": _scaled(r.number("model_error", None, nonneg=True), L),
         "kappa_sigma": r.number("kappa_sigma", 3.0, positive=True, at_most=10.0),
+        "drag_ff_per_s": r.number("drag_feedforward", None, nonneg=True, at_most=100.0),
+        "drag_ff_quad_per_m": _scaled(
+            r.number("drag_feedforward_quad", None, nonneg=True, at_most=100.0), 1.0 / L
+        ),
     }
     r.finish()
 
@@ -706,8 +714,18 @@ IDENTIFIED_BELIEFS: dict[str, dict[str, float]] = {
         "drag_per_s": 0.5606,
         "model_error_m_s2": 0.0581,
     },
+    # velocity + feed-forward setpoints with the preset's drag law fed forward
+    # (companion/setpoints.py): PX4's velocity loop closes on the plan, the feed-forward holds
+    # the speed against drag
+    "px4-sih-velff": {
+        "delay_s": 0.1223,
+        "tau_s": 0.0174,
+        "drag_per_s": 0.0018,
+        "model_error_m_s2": 0.0473,
+        "drag_ff_per_s": 0.1180,
+        "drag_ff_quad_per_m": 0.5720,
+    },
 }
-IDENTIFIED_BELIEFS["px4-sih-velff"] = dict(IDENTIFIED_BELIEFS["px4-sih-accel"])
 _DYNAMICS = ("delay_s", "tau_s", "drag_per_s")
 
 
@@ -718,14 +736,14 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     presets = plant_presets()
     fields = [f for f in BeliefConfig.__dataclass_fields__ if f not in ("plant", "kappa_sigma")]
     if name == "same":
-        base = {f: getattr(plant, f) for f in fields}
+        base = {f: getattr(plant, f, 0.0) for f in fields}  # a plant has no feed-forward
         ident = IDENTIFIED_BELIEFS.get(plant.preset)
         preset_dyn = presets.get(plant.preset, {})
         if ident and all(getattr(plant, f) == preset_dyn.get(f, 0.0) for f in _DYNAMICS):
             base.update(ident)  # the preset's own dynamics: its identified flight behaviour
     elif name in presets:
         p = PlantConfig(preset=name, **presets[name])
-        base = {f: getattr(p, f) for f in fields}
+        base = {f: getattr(p, f, 0.0) for f in fields}
         base.update(IDENTIFIED_BELIEFS.get(name, {}))
     else:
         raise ConfigError(

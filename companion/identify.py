@@ -20,6 +20,7 @@ Deterministic for a seed.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,19 +28,24 @@ from scipy.optimize import minimize
 
 from companion.plant import Plant, PlantParams
 from companion.robust import InnerLoop, axis_model
+from companion.setpoints import drag_feedforward
 
-__all__ = ["BeliefFit", "identify_belief", "flight_record"]
+__all__ = ["BeliefFit", "identify_belief", "identify_preset", "flight_record"]
 
 
 @dataclass(frozen=True)
 class BeliefFit:
     """``inner`` the fitted belief; ``model_error_m_s2`` the largest per-period acceleration
-    residual; ``rms_m_s2`` its RMS; ``periods`` how many periods were fitted."""
+    residual; ``rms_m_s2`` its RMS; ``periods`` how many periods were fitted;
+    ``drag_ff_per_s``, ``drag_ff_quad_per_m`` the drag law fed forward in that flight
+    (:mod:`companion.setpoints`)."""
 
     inner: InnerLoop
     model_error_m_s2: float
     rms_m_s2: float
     periods: int
+    drag_ff_per_s: float = 0.0
+    drag_ff_quad_per_m: float = 0.0
 
 
 def flight_record(
@@ -49,8 +55,22 @@ def flight_record(
     periods: int = 1500,
     substeps: int = 10,
     seed: int = 0,
+    drag_ff_per_s: float = 0.0,
+    v_max_m_s: float | None = None,
+    plan_inner: InnerLoop | None = None,
+    drag_ff_quad_per_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Commands (T,), positions and velocities (T + 1,) of one axis under plan-like commands."""
+    """Commands (T,), positions and velocities (T + 1,) of one axis under plan-like commands.
+
+    The setpoints are sent as the companion sends them (:mod:`companion.setpoints`): with
+    ``params.setpoint_mode == "velocity_ff"`` also the plan's mid-period velocity, the plan
+    being the commands flown by the belief ``plan_inner`` from rest (what the nominal state
+    does; the double integrator without one), and with ``drag_ff_per_s`` and
+    ``drag_ff_quad_per_m`` the drag feed-forward on that velocity. ``v_max_m_s`` keeps the
+    plan's speed within the nominal bound (as P_i(t) does)."""
+    velff = params.setpoint_mode == "velocity_ff"
+    ax = axis_model(period_s, plan_inner or InnerLoop())
+    z = np.zeros(ax.A.shape[0])  # the plan's belief state [p, v, further states]
     rng = np.random.default_rng(seed)
     quiet = params.with_(position_noise_m=0.0, velocity_noise_m_s=0.0, wind_gust_m_s2=0.0)
     plant = Plant(quiet, np.zeros((1, 2)), np.zeros((1, 2)), period_s / substeps, seed=seed)
@@ -64,9 +84,18 @@ def flight_record(
         u = float(np.clip(0.4 * (goal - P[k]) - 1.0 * V[k], -a_max_m_s2, a_max_m_s2))
         if (k // 20) % 5 == 4:  # every fifth 4-s window: full reversals, the worst a plan does
             u = a_max_m_s2 if (k // 5) % 2 == 0 else -a_max_m_s2
+        if v_max_m_s is not None:  # |v_{k+1}| <= v_max, v_{k+1} = free response + B[1] u
+            v_free = float(ax.A[1] @ z)
+            u = float(np.clip(u, (-v_max_m_s - v_free) / ax.B[1], (v_max_m_s - v_free) / ax.B[1]))
         cmd[k] = u
+        z_next = ax.A @ z + ax.B * u
+        v_mid = 0.5 * (z[1] + z_next[1])  # what companion.setpoints sends
+        z = z_next
+        ff = drag_feedforward(np.array([[v_mid, 0.0]]), drag_ff_per_s, drag_ff_quad_per_m)
+        sent = np.array([[u, 0.0]]) + ff
+        v_sp = np.array([[v_mid, 0.0]]) if velff else None
         for _ in range(substeps):
-            plant.step(np.array([[u, 0.0]]))
+            plant.step(sent, v_sp)
         P[k + 1], V[k + 1] = plant.p[0, 0], plant.v[0, 0]
     return cmd, P, V
 
@@ -93,37 +122,85 @@ def _residuals(theta: np.ndarray, period_s: float, cmd, P, V) -> np.ndarray:
 
 
 def identify_belief(
-    params: PlantParams, period_s: float, a_max_m_s2: float, seed: int = 0
+    params: PlantParams,
+    period_s: float,
+    a_max_m_s2: float,
+    seed: int = 0,
+    drag_ff_per_s: float = 0.0,
+    v_max_m_s: float | None = None,
+    drag_ff_quad_per_m: float = 0.0,
 ) -> BeliefFit:
-    """Fit the belief of ``params`` at ``period_s`` (module docstring)."""
+    """Fit the belief of ``params`` at ``period_s`` (module docstring), flown with the drag
+    feed-forward ``(drag_ff_per_s, drag_ff_quad_per_m)`` and the plan's speed within
+    ``v_max_m_s`` (:func:`flight_record`)."""
     if params.is_ideal:
         return BeliefFit(InnerLoop(), 0.0, 0.0, 0)
-    cmd, P, V = flight_record(params, period_s, a_max_m_s2, seed=seed)
     warm = 50  # let the structure's states settle
-
-    def cost(theta):
-        r = _residuals(theta, period_s, cmd, P, V)[warm:]
-        return float(np.mean(r**2))
-
-    starts = [
+    # with velocity targets the plan's velocity is the belief's own: refit from each fit
+    rounds = 3 if params.setpoint_mode == "velocity_ff" else 1
+    plan_inner: InnerLoop | None = None
+    x0s = [
         (params.delay_s, params.tau_s, params.drag_per_s),
         (params.delay_s, 0.2, params.drag_per_s),
         (0.0, 0.1, 0.0),
     ]
-    best = None
-    for x0 in starts:
-        r = minimize(
-            cost,
-            np.array(x0, dtype=float),
-            method="Nelder-Mead",
-            options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600},
+    for _ in range(rounds):
+        cmd, P, V = flight_record(
+            params,
+            period_s,
+            a_max_m_s2,
+            seed=seed,
+            drag_ff_per_s=drag_ff_per_s,
+            v_max_m_s=v_max_m_s,
+            plan_inner=plan_inner,
+            drag_ff_quad_per_m=drag_ff_quad_per_m,
         )
-        if best is None or r.fun < best.fun:
-            best = r
-    theta = np.maximum(best.x, 0.0)
+
+        def cost(theta, cmd=cmd, P=P, V=V):
+            r = _residuals(theta, period_s, cmd, P, V)[warm:]
+            return float(np.mean(r**2))
+
+        best = None
+        for x0 in x0s:
+            r = minimize(
+                cost,
+                np.array(x0, dtype=float),
+                method="Nelder-Mead",
+                options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600},
+            )
+            if best is None or r.fun < best.fun:
+                best = r
+        theta = np.maximum(best.x, 0.0)
+        plan_inner = InnerLoop(*[float(t) for t in theta])
     r = _residuals(theta, period_s, cmd, P, V)[warm:]
     inner = InnerLoop(*[round(float(t), 4) for t in theta])
     return BeliefFit(inner, float(np.max(np.abs(r))), float(np.sqrt(np.mean(r**2))), len(r))
+
+
+def identify_preset(
+    name: str, period_s: float = 0.2, a_max_m_s2: float = 0.6096, v_max_m_s: float = 2.032
+) -> BeliefFit:
+    """The belief of preset ``name`` as :data:`companion.config.IDENTIFIED_BELIEFS` holds it
+    (the paper's control period, nominal acceleration and nominal speed bound by default).
+
+    A velocity + feed-forward preset is flown with the preset's own drag law as the drag
+    feed-forward (:mod:`companion.setpoints`; the law identified from the stack's responses,
+    :mod:`tools.fit_stacks`) and the plan's speed within the nominal bound."""
+    from companion.plant import PRESETS
+
+    params = PRESETS[name]
+    if params.setpoint_mode != "velocity_ff":
+        return identify_belief(params, period_s, a_max_m_s2)
+    c1, c2 = params.drag_per_s, params.drag_quad_per_m
+    fit = identify_belief(
+        params,
+        period_s,
+        a_max_m_s2,
+        drag_ff_per_s=c1,
+        drag_ff_quad_per_m=c2,
+        v_max_m_s=v_max_m_s,
+    )
+    return dataclasses.replace(fit, drag_ff_per_s=c1, drag_ff_quad_per_m=c2)
 
 
 def main() -> int:  # pragma: no cover - regenerates companion.config.IDENTIFIED_BELIEFS
@@ -132,11 +209,12 @@ def main() -> int:  # pragma: no cover - regenerates companion.config.IDENTIFIED
     for name, params in PRESETS.items():
         if params.is_ideal:
             continue
-        f = identify_belief(params, 0.2, 0.6096)
+        f = identify_preset(name)
         print(
             f"{name}: delay_s {f.inner.delay_s:.4f}, tau_s {f.inner.tau_s:.4f}, drag_per_s "
             f"{f.inner.drag_per_s:.4f}, model_error_m_s2 (rms) {f.rms_m_s2:.4f} "
-            f"(max {f.model_error_m_s2:.4f}, {f.periods} periods)"
+            f"(max {f.model_error_m_s2:.4f}, {f.periods} periods), drag_ff_per_s "
+            f"{f.drag_ff_per_s:.4f}, drag_ff_quad_per_m {f.drag_ff_quad_per_m:.4f}"
         )
     return 0
 

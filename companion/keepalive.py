@@ -61,7 +61,11 @@ class CommandPlan:
     accel : ndarray, shape (m, n)
         Acceleration rows [m/s^2, team NED, n planned axes] (zeros for "velocity").
     vel : ndarray, shape (m, n)
-        Velocity targets (the plan's velocity at the end of each row's period) [m/s].
+        Velocity targets (the plan's velocity at the middle of each row's period, see
+        :mod:`companion.setpoints`) [m/s].
+    ff : ndarray, shape (m, n), optional
+        Drag feed-forward added to each row's acceleration when it is sent, not part of the
+        plan (the prediction integrates ``accel``) [m/s^2]; None = none.
     """
 
     t_s: float
@@ -69,6 +73,7 @@ class CommandPlan:
     kind: str
     accel: np.ndarray
     vel: np.ndarray
+    ff: np.ndarray | None = None
 
     @classmethod
     def brake(cls, t_s: float, period_s: float, n: int) -> CommandPlan:
@@ -93,6 +98,12 @@ class CommandPlan:
     def row_start(self, j: int) -> float:
         return self.t_s + j * self.period_s
 
+    def sent_accel(self, j: int) -> np.ndarray:
+        """Row ``j``'s acceleration as it goes on the wire: the plan's plus the feed-forward."""
+        if self.ff is None:
+            return self.accel[j]
+        return self.accel[j] + self.ff[j]
+
     def accel_at(self, t: float) -> np.ndarray:
         """Acceleration in force at ``t`` for the prediction (zero past the end)."""
         j = self.row_at(t)
@@ -107,7 +118,7 @@ class CommandPlan:
         else:
             acc = np.asarray(u, dtype=float).reshape(1, -1)
             return CommandPlan(self.t_s, self.period_s, ACCEL, acc, np.full_like(acc, np.nan))
-        return CommandPlan(self.t_s, self.period_s, self.kind, acc, self.vel)
+        return CommandPlan(self.t_s, self.period_s, self.kind, acc, self.vel, self.ff)
 
 
 def integrate_plans(

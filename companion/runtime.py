@@ -342,7 +342,7 @@ class CompanionRuntime:
             self.ap.send_velocity_zero(tb)
         else:
             a3, v3 = np.zeros(3), np.zeros(3)
-            a3[:n] = plan.accel[row]
+            a3[:n] = plan.sent_accel(row)
             v3[:n] = plan.vel[row]
             if plan.kind == VELOCITY:
                 self.ap.send_velocity_accel_setpoint(

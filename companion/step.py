@@ -24,7 +24,8 @@ from companion.clock import BootClock
 from companion.config import Scenario
 from companion.keepalive import ACCEL, CommandPlan, integrate_plans
 from companion.local_problem import LocalProblemCache
-from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
+from companion.scheme import PeerInfo, StepReason, StepResult, VehicleScheme
+from companion.setpoints import step_setpoints
 from companion.sets import SetsDesign, design_sets
 from mavlink_bridge.autopilot import AutopilotAdapter, StateUnavailable
 from mavlink_bridge.connection import mavlink
@@ -153,6 +154,8 @@ class StepCore:
         self.id = self.vehicle.id
         self.n = scenario.model.dimensions
         self.period_s = scenario.model.period_s
+        # the belief's drag feed-forward on every acceleration sent (companion/setpoints.py)
+        self.drag_ff = (scenario.belief.drag_ff_per_s, scenario.belief.drag_ff_quad_per_m)
         self.origin = team_origin_of(scenario)
         self.adapter = adapter
         self.design = design if design is not None else design_sets(scenario)
@@ -328,33 +331,12 @@ class StepCore:
 
     def command_plan(self, res: StepResult, x: np.ndarray, t_s: float) -> CommandPlan:
         """What step ``res`` commands from ``t_s`` on (see :mod:`companion.keepalive`): a
-        nominal plan's inputs over its horizon, with the plan's velocities (the velocity +
-        feed-forward mode); anything else (emergency g(x, r_e), a recovery's command, no plan)
-        for one period. Pure."""
-        n, ts = self.n, self.period_s
-        u = np.asarray(res.u, dtype=float).reshape(1, n)
-        plan = res.plan
-        if (
-            res.mode is Mode.NOMINAL
-            and plan is not None
-            and plan.feasible
-            and plan.inputs_self is not None
-            and plan.states_self is not None
-            and (
-                np.allclose(plan.inputs_self[0], u[0], atol=1e-9)
-                or res.next_state is not None  # robust: u = u_0 + the tube's correction
-            )
-        ):
-            acc = np.array(plan.inputs_self, dtype=float)
-            # the plan's velocities (a belief model's further states are not sent)
-            vel = np.array(plan.states_self[1:, n : 2 * n], dtype=float)
-            acc[0] = u[0]  # bit for bit what is sent
-            if np.all(np.isfinite(x)) and res.next_state is None:
-                vel[0] = x[n:] + u[0] * ts
-        else:
-            acc = u.copy()
-            vel = (x[n:] + u[0] * ts).reshape(1, n) if np.all(np.isfinite(x)) else u * np.nan
-        return CommandPlan(float(t_s), ts, ACCEL, acc, vel)
+        nominal plan's inputs over its horizon, with the plan's mid-row velocities (the
+        velocity + feed-forward mode) and the belief's drag feed-forward
+        (:func:`companion.setpoints.step_setpoints`); anything else (emergency g(x, r_e), a
+        recovery's command, no plan) for one period. Pure."""
+        acc, vel, ff = step_setpoints(res, x, self.period_s, *self.drag_ff)
+        return CommandPlan(float(t_s), self.period_s, ACCEL, acc, vel, ff if ff.any() else None)
 
     def discard_command(self) -> None:
         """The last step's command was not sent: the one before stays in force."""

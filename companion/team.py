@@ -23,6 +23,7 @@ from companion.model import double_integrator, double_integrator_with_lag
 from companion.plant import Plant, PlantParams
 from companion.preflight import preflight
 from companion.scheme import Mode, PeerInfo, StepReason, StepResult, VehicleScheme
+from companion.setpoints import step_setpoints
 from companion.sets import SetsDesign, design_sets
 
 __all__ = [
@@ -183,7 +184,8 @@ def run_team(
         p0, v0 = initial_states[:, :n].copy(), initial_states[:, n : 2 * n].copy()
     truth = Plant(pp, p0, v0, ts / substeps, seed=s.sim.seed if seed is None else seed)
     x = truth.state()
-    v_believed = x[:, n:].copy()  # each companion's measured velocity (velocity_ff setpoints)
+    x_used = x[:, : 2 * n].copy()  # the state each companion stepped from (its setpoints)
+    drag_ff = (s.belief.drag_ff_per_s, s.belief.drag_ff_quad_per_m)
     down = np.array([v.position_m[2] for v in s.vehicles])  # planar: altitude held
 
     schemes = [VehicleScheme(s, k, design=design) for k in range(nv)]
@@ -265,7 +267,7 @@ def run_team(
                     )
                 )
             meas = np.concatenate(truth.measure(rng, i))
-            v_believed[i] = meas[n:]
+            x_used[i] = meas[: 2 * n]
             res = schemes[i].step(t, meas, peers)
             step_results.append(res)
 
@@ -292,9 +294,16 @@ def run_team(
         # held over the period; the gust is drawn once per period
         truth.update_wind(rng, ts)
         u_apply = np.clip(u_arr[step], -a_lim, a_lim)
+        # what the companion sends (companion/setpoints.py): row 0's mid-period velocity target
+        # and the drag feed-forward, held over the period as the stack holds a setpoint
+        v_target = np.full((nv, n), np.nan)
+        for i, r in enumerate(step_results):
+            _, vel_rows, ff_rows = step_setpoints(r, x_used[i], ts, *drag_ff)
+            v_target[i] = vel_rows[0]
+            u_apply[i] += ff_rows[0]
         for sub in range(substeps):
-            if pp.setpoint_mode == "velocity_ff":  # one setpoint per sub-step along the plan
-                truth.step(u_apply, v_believed + u_apply * (sub * truth.dt_s))
+            if pp.setpoint_mode == "velocity_ff":
+                truth.step(u_apply, v_target)
             else:
                 truth.step(u_apply)
             idx = step * substeps + sub + 1

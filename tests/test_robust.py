@@ -227,6 +227,7 @@ def test_belief_model_matches_the_plant_step_response_of_the_identified_stacks()
     started from hover and re-anchored at the plant's state every period as in flight."""
     from companion.config import IDENTIFIED_BELIEFS
     from companion.plant import PRESETS, Plant
+    from companion.setpoints import drag_feedforward
 
     Ts, sub = 0.2, 20
     cmds = [0.6] * 20 + [-0.6] * 20 + [0.0] * 20
@@ -240,9 +241,17 @@ def test_belief_model_matches_the_plant_step_response_of_the_identified_stacks()
             worst = 0.0
             for u in cmds:
                 xi[0], xi[1] = plant.p[0, 0], plant.v[0, 0]
+                v0 = xi[1]
                 xi = ax.A @ xi + ax.B * u
+                # sent as the companion sends it (companion/setpoints.py): velocity + feed-forward
+                # presets get the mid-period velocity and the belief's drag law on top
+                v_mid = np.array([[0.5 * (v0 + xi[1]), 0.0]])
+                sent = np.array([[u, 0.0]]) + drag_feedforward(
+                    v_mid, ident.get("drag_ff_per_s", 0.0), ident.get("drag_ff_quad_per_m", 0.0)
+                )
+                vel = v_mid if params.setpoint_mode == "velocity_ff" else None
                 for _ in range(sub):
-                    plant.step(np.array([[u, 0.0]]))
+                    plant.step(sent, vel)
                 # one-period prediction error, as an acceleration
                 worst = max(worst, abs(plant.v[0, 0] - xi[1]) / Ts)
             errs[label] = worst
