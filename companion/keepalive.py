@@ -128,21 +128,29 @@ def integrate_plans(
     t_to: float,
     cur: CommandPlan | None,
     prev: CommandPlan | None,
+    delay_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Double-integrator prediction (model (1)) of (p, v) (n,) from ``t_from`` to ``t_to`` under
-    the plans in force: ``cur`` from its t_s on, ``prev`` before that (zero without one)."""
+    the plans in force: ``cur`` from its t_s on, ``prev`` before that (zero without one).
+
+    ``delay_s``: the stack's dead time of the belief (:mod:`companion.robust`): the vehicle
+    flies at time ``tau`` what was sent at ``tau - delay_s``. Over the prediction (the sample's
+    age plus the lead, about 0.2 s) that is most of the motion a new command changes, and
+    predicting it undelayed puts the state the next step starts from up to ``du * delay_s``
+    off the belief (0.1-0.2 m/s after a brake on PX4), which the tube has to absorb."""
     if not t_to > t_from:
         return p, v
+    d = float(delay_s)
     cuts = {t_from, t_to}
     for plan in (cur, prev):
         if plan is None:
             continue
-        cuts.add(plan.t_s)
+        cuts.add(plan.t_s + d)
         for j in range(1, plan.rows + 1):
-            cuts.add(plan.row_start(j))
+            cuts.add(plan.row_start(j) + d)
     pts = sorted(c for c in cuts if t_from <= c <= t_to)
     for a, b in zip(pts[:-1], pts[1:], strict=True):
-        mid = 0.5 * (a + b)
+        mid = 0.5 * (a + b) - d  # when what flies now was sent
         if cur is not None and mid >= cur.t_s:
             u = cur.accel_at(mid)
         elif prev is not None:

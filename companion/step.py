@@ -156,6 +156,8 @@ class StepCore:
         self.period_s = scenario.model.period_s
         # the belief's drag feed-forward on every acceleration sent (companion/setpoints.py)
         self.drag_ff = (scenario.belief.drag_ff_per_s, scenario.belief.drag_ff_quad_per_m)
+        # the own-state prediction flies the commands with the belief's dead time
+        self.belief_delay_s = float(scenario.belief.delay_s)
         self.origin = team_origin_of(scenario)
         self.adapter = adapter
         self.design = design if design is not None else design_sets(scenario)
@@ -301,7 +303,9 @@ class StepCore:
             return np.full(2 * n, np.nan), abs(dt)
         p = np.array(st.pos_ned_m[:n], dtype=float)
         v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        p, v = integrate_plans(p, v, t, t_ref_s, self._plan, self._plan_before)
+        p, v = integrate_plans(
+            p, v, t, t_ref_s, self._plan, self._plan_before, self.belief_delay_s
+        )
         return np.concatenate([p, v]), abs(dt)
 
     def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:

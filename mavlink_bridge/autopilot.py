@@ -180,7 +180,7 @@ class ZHold:
     kd_accel: float = 1.8  # [1/s]
     ki_accel: float = 0.3  # [1/s^3]
     max_integral_m_s2: float = 1.0  # anti-windup bound of ki_accel int(e)
-    kp_vel: float = 1.0  # [1/s]
+    kp_vel: float = 2.0  # [1/s] (1.0 left 0.32-0.34 m peaks on PX4 SIH while it manoeuvres)
     max_accel_m_s2: float = 2.0
     max_vel_m_s: float = 1.0
 

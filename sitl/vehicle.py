@@ -234,7 +234,11 @@ class Fleet:
         plant = self.plant
         p_old, v_old, a_old = plant.p.copy(), plant.v.copy(), plant.a.copy()
         err = self.p_sp - self.p
-        err[:, 2] += plant.alt_bias_m  # the stack's altitude hold settles off its target
+        # the stack's altitude hold settles off its target, in the air only: armed on the ground
+        # a stack idles (PX4's land detector), it does not hop up to its hold error (with a
+        # bias upwards the vehicle bounced on the ground, flickered "in air", and PX4's
+        # take-off then answered "already flying" and the vehicle auto-disarmed)
+        err[:, 2] += np.where(self.landed, 0.0, plant.alt_bias_m)
         v_t = self.kp_on * self._kp * err + self.v_ff
         # speed limits of the position loop (only where the position loop is closed)
         sp_xy = np.hypot(v_t[:, 0], v_t[:, 1])

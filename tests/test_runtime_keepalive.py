@@ -56,6 +56,33 @@ def test_prediction_follows_the_rows_the_keeper_sends():
     np.testing.assert_allclose(one[1], v0 + prev.accel[0] * 0.1 + cur.accel[0] * 0.2)
 
 
+def test_prediction_flies_the_commands_with_the_belief_dead_time():
+    """With the stack's dead time d the vehicle flies at tau what was sent at tau - d: the
+    prediction must use the older rows for d after each switch (companion/keepalive.py)."""
+    prev, cur = _plan(9.8, 1), _plan(10.0, 3)
+    p0, v0 = np.zeros(2), np.array([1.0, 0.0])
+    d = 0.12
+    # from 9.9 to 10.5: prev's row until 10.12, cur's row 0 until 10.32, row 1 until 10.5
+    p, v = p0.copy(), v0.copy()
+    for u, h in ((prev.accel[0], 0.22), (cur.accel[0], 0.2), (cur.accel[1], 0.18)):
+        p, v = p + v * h + 0.5 * u * h * h, v + u * h
+    got = integrate_plans(p0, v0, 9.9, 10.5, cur, prev, delay_s=d)
+    np.testing.assert_allclose(got[0], p, atol=1e-12)
+    np.testing.assert_allclose(got[1], v, atol=1e-12)
+    # and it is what a plant with that dead time does with those setpoints
+    from companion.plant import Plant, PlantParams
+
+    plant = Plant(PlantParams(delay_s=d), p0[None, :], v0[None, :], 0.002)
+    for k in range(450):  # 9.6 .. 10.5 in 2 ms steps: the first 0.3 s only fill the delay line
+        t = 9.6 + 0.002 * k
+        plant.step((cur.accel_at(t) if t >= cur.t_s else prev.accel_at(t))[None, :])
+        if t < 9.9 - 1e-9:
+            plant.p[:], plant.v[:] = p0, v0
+    np.testing.assert_allclose(plant.v[0], got[1], atol=2e-3)
+    undelayed = integrate_plans(p0, v0, 9.9, 10.5, cur, prev)
+    assert np.abs(plant.v[0] - undelayed[1]).max() > 10 * np.abs(plant.v[0] - got[1]).max()
+
+
 def test_gap_is_a_quarter_of_the_stack_timeout_at_most():
     assert keeper_gap_s(0.2, 1.0) == pytest.approx(0.25)
     assert keeper_gap_s(0.2, 3.0) == pytest.approx(0.25)

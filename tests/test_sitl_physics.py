@@ -160,3 +160,30 @@ def test_px4_altitude_hold_settles_off_target_within_its_bound():
     lo, hi = p.alt_hold_error_m
     assert np.all((err > lo - 0.02) & (err < hi + 0.02))
     np.testing.assert_allclose(fleet.p[:, 2], -10.0 + fleet.plant.alt_bias_m, atol=0.02)
+
+
+def test_armed_on_the_ground_a_px4_vehicle_idles_whatever_its_altitude_hold_error():
+    """The hold error is an airborne thing: armed on the ground the vehicle stays landed (with
+    an upward error it used to hop, flicker "in air", and PX4's take-off then did nothing)."""
+    from companion.plant import PRESETS
+
+    p = PRESETS["px4-sih-velff"]
+    n = 16
+    fleet = Fleet(n, PhysicsParams(dt_s=0.01, plant=p, seed=5), np.zeros((n, 3)), np.zeros((n, 3)))
+    assert (fleet.plant.alt_bias_m < -0.2).any()  # some want to sit above their target
+    fleet.motors_on[:] = True  # armed
+    for i in range(n):
+        fleet.hold_position(i)
+    landed_all_along = np.ones(n, dtype=bool)
+    for _ in range(500):
+        fleet.step()
+        landed_all_along &= fleet.landed
+    assert landed_all_along.all()
+    np.testing.assert_allclose(fleet.p[:, 2], 0.0)
+    # and a take-off still lifts off, to its target plus the hold error
+    for i in range(n):
+        fleet.set_target(i, pos=np.array([0.0, 0.0, -5.0]))
+    for _ in range(3000):
+        fleet.step()
+    assert not fleet.landed.any()
+    np.testing.assert_allclose(fleet.p[:, 2], -5.0 + fleet.plant.alt_bias_m, atol=0.05)
