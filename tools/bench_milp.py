@@ -1,4 +1,4 @@
-"""Benchmark of the local MILP P_i(t) (issue 3, DESIGN section 3): reused vs fresh vs cvxpy.
+"""Benchmark of the local MILP P_i(t) (issues 3, 10, 12; DESIGN section 3).
 
 ``bench_milp(n_instances, quick) -> dict`` runs, in one process and on the same instances:
 
@@ -12,19 +12,58 @@ on planar N = 10, 2 neighbours, 2 obstacles, with states from the paper scenario
 snapshots are taken along the way and perturbed, and each instance is assembled by the
 vehicle's own :meth:`VehicleScheme.local_input` (graph, Xi_v, zone and gain from the off-line
 design), keeping those with exactly two neighbours and the two obstacles. Prints nothing.
+
+``bench_belief(instance_set, n_instances)`` times the reused model on instances of the robust
+scheme on a belief model with extra (lag, delay) states, collected by :func:`belief_instances`
+from an in-process run (:func:`companion.team.run_team`): every P_i(t) the vehicles' schemes
+pass to their :class:`~companion.local_problem.LocalProblemCache` during the flight is
+recorded as it is (``VehicleScheme._step_robust`` assembles it: nominal state z, tightened
+boxes, ranged (16c) rows over the augmented state), with the scheme's own parameters. Sets:
+
+* ``combined``: the paper preset on issue 10's combined rung (lag 0.3 s, noise, gusts, lossy
+  late link; ``tools.bench_robustness.rung_scenario``), 6 vehicles, 2 obstacles, belief
+  state (p, v, a) per axis. The pre-flight check refuses its start speed (outside the robust
+  Xi_v, BENCHMARKS.md), so it is flown without the check: the instances are what the scheme
+  solves then, emergencies included.
+* ``px4``: configs/launch_three_px4.toml, whose belief is the px4-sih-accel identification
+  (delay 0.111 s, tau 0.049 s, drag 0.56/s): belief state (p, v, a, one delay buffer) per axis,
+  3 vehicles, no obstacle.
+
+The solver limit is lifted during the collection (10 s, as bench_robustness does), so the
+instances do not depend on the machine's speed. Each instance is timed with the time limit
+off, min of ``repeats`` passes over the set (one reused model per set, instances in a seeded
+random order), wall time of ``LocalProblem.solve`` (Python included) next to HiGHS's own time.
+
+CLI: ``python3 -m tools.bench_milp --set paper|combined|px4|all [--n N] [--json]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from companion.config import DEFAULT_CONFIG, Scenario, load_scenario
 from companion.local_problem import LocalInput, LocalProblem, LocalProblemParams
 
-__all__ = ["bench_milp", "paper_params", "paper_instances"]
+__all__ = [
+    "bench_milp",
+    "bench_belief",
+    "belief_instances",
+    "belief_scenario",
+    "paper_params",
+    "paper_instances",
+    "BELIEF_SETS",
+    "main",
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+BELIEF_SETS = ("combined", "px4")
 
 
 def paper_params(scenario: Scenario | None = None, **overrides) -> LocalProblemParams:
@@ -159,3 +198,164 @@ def bench_milp(
             k: v for k, v in dataclasses.asdict(params).items() if isinstance(v, (int, float, bool))
         },
     }
+
+
+# ------------------------------------------------------------------------ belief-model instances
+
+
+def belief_scenario(instance_set: str, duration_s: float = 40.0) -> Scenario:
+    """The scenario of a belief instance set (module docstring), solver limit lifted."""
+    if instance_set == "combined":
+        from tools.bench_robustness import rung_scenario
+
+        return rung_scenario("combined", duration_s)  # time_limit_s = 10 s there
+    if instance_set == "px4":
+        sc = load_scenario(ROOT / "configs" / "launch_three_px4.toml")
+        return dataclasses.replace(sc, rhc=dataclasses.replace(sc.rhc, time_limit_s=10.0))
+    raise ValueError(f"unknown instance set {instance_set!r}; expected one of {BELIEF_SETS}")
+
+
+_BELIEF_CACHE: dict = {}
+
+
+def _record_flight(instance_set: str, duration_s: float) -> list[tuple]:
+    """Every (params, LocalInput) the schemes solve in one in-process flight, in order."""
+    from companion.local_problem import LocalProblemCache
+    from companion.team import run_team
+
+    key = (instance_set, duration_s)
+    if key in _BELIEF_CACHE:
+        return _BELIEF_CACHE[key]
+    sc = belief_scenario(instance_set, duration_s)
+    seen: list[tuple] = []
+    original = LocalProblemCache.solve
+
+    def recording(self, inp, warm_start=None):
+        seen.append((self.params, inp))
+        return original(self, inp, warm_start)
+
+    LocalProblemCache.solve = recording  # the seam: what the scheme passes, as it passes it
+    try:
+        run_team(sc, duration_s=duration_s, check=instance_set != "combined")
+    finally:
+        LocalProblemCache.solve = original
+    _BELIEF_CACHE[key] = seen
+    return seen
+
+
+def belief_instances(
+    instance_set: str, n_instances: int, seed: int = 0, duration_s: float = 40.0
+) -> tuple[LocalProblemParams, list[LocalInput]]:
+    """``n_instances`` P_i(t) instances of a belief set (module docstring), drawn at random
+    (seeded) from the flight, keeping the set's structure (2 neighbours and the scenario's
+    obstacle count). Returns the scheme's parameters (time limit off) and the instances."""
+    seen = _record_flight(instance_set, duration_s)
+    n_obs = len(belief_scenario(instance_set, duration_s).obstacles)
+    keep = [
+        (p, inp)
+        for p, inp in seen
+        if np.asarray(inp.x_neighbours).shape[0] == 2 and len(inp.obstacles) == n_obs
+    ]
+    if not keep:
+        raise RuntimeError(f"{instance_set}: no instance with 2 neighbours and {n_obs} obstacles")
+    rng = np.random.default_rng(seed)
+    pick = rng.permutation(len(keep))[: min(n_instances, len(keep))]
+    params = dataclasses.replace(keep[0][0], time_limit_s=float("inf"))
+    return params, [keep[int(i)][1] for i in pick]
+
+
+def time_instances(
+    params: LocalProblemParams, insts: list[LocalInput], repeats: int = 3, n_obstacles=None
+) -> dict:
+    """Min-of-``repeats`` wall time per instance on one reused model, and what the solver did:
+    free binaries, B&B LPs, the LP HiGHS saw (columns x rows), HiGHS time; summaries."""
+    k = np.asarray(insts[0].x_neighbours).shape[0]
+    o = len(insts[0].obstacles) if n_obstacles is None else n_obstacles
+    prob = LocalProblem(params, k, o)
+    wall = np.full(len(insts), np.inf)
+    highs = np.full(len(insts), np.inf)
+    free, lps, cols, rows, objs, statuses = [], [], [], [], [], {}
+    for rep in range(repeats):
+        for i, inp in enumerate(insts):
+            t0 = time.perf_counter()
+            res = prob.solve(inp)
+            wall[i] = min(wall[i], time.perf_counter() - t0)
+            highs[i] = min(highs[i], res.stats.solve_time_s)
+            if rep == 0:
+                free.append(res.stats.n_binaries_free)
+                lps.append(res.stats.nodes)
+                cols.append(prob.h.getNumCol())
+                rows.append(prob.h.getNumRow())
+                objs.append(res.stats.objective)
+                statuses[res.status.value] = statuses.get(res.status.value, 0) + 1
+    ms = wall * 1e3
+
+    def pct(a, q):
+        return round(float(np.percentile(a, q)), 2)
+
+    return {
+        "n": len(insts),
+        "p50_ms": pct(ms, 50),
+        "p95_ms": pct(ms, 95),
+        "max_ms": round(float(ms.max()), 2),
+        "highs_p50_ms": pct(highs * 1e3, 50),
+        "highs_p95_ms": pct(highs * 1e3, 95),
+        "python_p50_ms": pct(ms - highs * 1e3, 50),
+        "statuses": statuses,
+        "n_binaries": prob.st.n_binaries,
+        "structure_cols_rows": [prob.st.ncol, prob.st.nrow],
+        "mean_free_binaries": round(float(np.mean(free)), 2),
+        "p95_free_binaries": pct(free, 95),
+        "mean_bnb_lps": round(float(np.mean(lps)), 2),
+        "p95_bnb_lps": pct(lps, 95),
+        "median_lp_cols_rows": [int(np.median(cols)), int(np.median(rows))],
+        "objectives": [float(x) for x in objs],
+        "n_states": params.n_states,
+        "times_ms": [round(float(x), 3) for x in ms],
+    }
+
+
+def bench_belief(
+    instance_set: str, n_instances: int = 200, seed: int = 0, repeats: int = 3, **overrides
+) -> dict:
+    """Time the reused model on a belief set (``combined`` or ``px4``) or on ``paper``."""
+    if instance_set == "paper":
+        params = paper_params(time_limit_s=float("inf"))
+        insts = paper_instances(n_instances, seed=seed)
+    else:
+        params, insts = belief_instances(instance_set, n_instances, seed=seed)
+    params = dataclasses.replace(params, **overrides)
+    out = time_instances(params, insts, repeats)
+    out["set"] = instance_set
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
+    ap = argparse.ArgumentParser(prog="python3 -m tools.bench_milp", description=__doc__)
+    ap.add_argument("--set", default="all", choices=("paper", *BELIEF_SETS, "all"))
+    ap.add_argument("--n", type=int, default=200, help="instances per set")
+    ap.add_argument("--repeats", type=int, default=3, help="passes over the set (min taken)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", metavar="FILE", help="write every figure (per-instance too)")
+    args = ap.parse_args(argv)
+    sets = ("paper", *BELIEF_SETS) if args.set == "all" else (args.set,)
+    results = {}
+    print("| set | nx | n | p50 ms | p95 ms | max ms | HiGHS p95 | free bin. | B&B LPs | LP |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name in sets:
+        r = bench_belief(name, args.n, args.seed, args.repeats)
+        results[name] = r
+        c, w = r["median_lp_cols_rows"]
+        print(
+            f"| {name} | {r['n_states']} | {r['n']} | {r['p50_ms']} | {r['p95_ms']} | "
+            f"{r['max_ms']} | {r['highs_p95_ms']} | {r['mean_free_binaries']} | "
+            f"{r['mean_bnb_lps']} | {c} x {w} |"
+        )
+        sys.stdout.flush()
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
