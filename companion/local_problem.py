@@ -287,7 +287,7 @@ class LocalProblemParams:
     lp_dive: bool = True  # LP bound + rounding before branch and bound
     lp_presolve: bool = False  # presolve for the re-solved LPs (off: simplex hot start)
     root_lp_presolve: bool = False  # presolve for the root LP (helped the full model only)
-    branching: str = "first"  # disjunction choice in the B&B: first|earliest|undecided|decided
+    branching: str = "earliest"  # disjunction choice in the B&B: first|earliest|undecided|decided
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
     xi_v_plan_margin: float = 0.0  # planned speeds (k >= 1) inside (1 - margin) Xi_v
@@ -297,6 +297,8 @@ class LocalProblemParams:
     # Xi_v rows are symmetric, -h <= H v <= h: one ranged LP row per pair (the robust design's
     # (16c) rows come in +/- pairs; half the rows of writing both)
     xi_v_symmetric: bool = False
+    # (16c)(16d) rows that the input box alone implies (exact reachable ranges) are left out
+    drop_implied_xi_rows: bool = True
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
@@ -470,15 +472,60 @@ def reachable_intervals(
 _REACH_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
+def reachable_outputs_linear(
+    model: LinearModel, C: np.ndarray, x0: np.ndarray, horizon: int, a_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ranges of the outputs ``y_k = C x_k`` of a linear model under ``|u_j| <= a_max``.
+
+    ``y_k = C A^k x0 + sum_{j<k} C A^(k-1-j) B u_j``. The input box is separable (each
+    ``u_j`` component on its own interval), so the largest ``y_k`` row is the free response
+    plus ``a_max`` times the absolute sum of that row's impulse responses (the support
+    function of the reachable set under the input box, no LP), the smallest minus the same.
+    Exact for the input box alone; other constraints (speed box, Xi_v) only shrink the set,
+    so the ranges stay valid outer bounds of every feasible plan of P_i(t).
+
+    Parameters
+    ----------
+    C : ndarray, shape (r, nx)
+    x0 : ndarray, shape (m, nx)
+
+    Returns
+    -------
+    centre, half : ndarray, shapes (m, N + 1, r) and (N + 1, r): ``y_k`` ranges over
+    ``centre -+ half``.
+    """
+    C = np.asarray(C, dtype=float)
+    key = (model.A.tobytes(), model.B.tobytes(), C.tobytes(), C.shape, horizon)
+    hit = _REACH_CACHE.get(key)
+    if hit is None:
+        nx = model.n_states
+        free = np.empty((horizon + 1, C.shape[0], nx))
+        spread = np.zeros((horizon + 1, C.shape[0]))
+        Ak = np.eye(nx)
+        for k in range(horizon + 1):
+            free[k] = C @ Ak
+            Ak = model.A @ Ak
+        # impulse responses C A^j B, summed in absolute value up to k - 1
+        Mj = model.B.copy()
+        acc = np.zeros((C.shape[0], model.n_inputs))
+        for k in range(1, horizon + 1):
+            acc = acc + np.abs(C @ Mj)
+            spread[k] = acc.sum(axis=1)
+            Mj = model.A @ Mj
+        hit = _REACH_CACHE[key] = (free, spread)
+    free, spread = hit
+    centre = np.einsum("kaj,mj->mka", free, np.asarray(x0, dtype=float))
+    return centre, a_max * spread
+
+
 def reachable_intervals_linear(
     model: LinearModel, x0: np.ndarray, horizon: int, a_max: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Outer bounds of the reachable positions of any linear model under ``|u| <= a_max``.
 
-    ``p_k = C A^k x0 + sum_{j<k} C A^(k-1-j) B u_j``, so the interval is the free response
-    plus or minus ``a_max`` times the absolute row sums of the impulse responses. Valid for
-    every model (the speed box is ignored, so it is looser than :func:`reachable_intervals`,
-    which is exact for the double integrator); big-M values only need a valid bound.
+    :func:`reachable_outputs_linear` with ``C = [I 0]``: exact under the input box alone
+    (the speed box is ignored, so it is looser than :func:`reachable_intervals`, which is
+    exact for the double integrator with its speed box); big-M values only need a valid bound.
 
     Parameters
     ----------
@@ -489,28 +536,9 @@ def reachable_intervals_linear(
     lo, hi : ndarray, shape (m, N + 1, n)
     """
     n = model.n_axes
-    key = (model.A.tobytes(), model.B.tobytes(), horizon)
-    hit = _REACH_CACHE.get(key)
-    if hit is None:
-        nx = model.n_states
-        free = np.empty((horizon + 1, n, nx))
-        spread = np.zeros((horizon + 1, n))
-        Ak = np.eye(nx)
-        for k in range(horizon + 1):
-            free[k] = Ak[:n]
-            Ak = model.A @ Ak
-        # impulse responses C A^j B, summed in absolute value up to k - 1
-        Mj = model.B.copy()
-        acc = np.zeros((n, model.n_inputs))
-        for k in range(1, horizon + 1):
-            acc = acc + np.abs(Mj[:n])
-            spread[k] = acc.sum(axis=1)
-            Mj = model.A @ Mj
-        hit = _REACH_CACHE[key] = (free, spread)
-    free, spread = hit
-    centre = np.einsum("kaj,mj->mka", free, np.asarray(x0, dtype=float))
-    half = a_max * spread[None]
-    return centre - half, centre + half
+    C = np.eye(model.n_states)[:n]
+    centre, half = reachable_outputs_linear(model, C, x0, horizon, a_max)
+    return centre - half[None], centre + half[None]
 
 
 def right_of_way_side(
@@ -714,6 +742,7 @@ class _Structure:
         Hb, hb = (np.vstack([H, -H]), np.tile(p.xi_v_h, 2)) if p.xi_v_symmetric else (H, p.xi_v_h)
         self.xi_box = _xi_box(Hb, hb) if H.shape[1] == n else None
         n_xi_rows = 0 if self.xi_box is not None else H.shape[0]
+        self.xi_C = np.hstack([np.zeros((H.shape[0], n)), H])  # the rows as outputs H x_k[n:]
         self.R_xi = new_rows((nv, N + 1, n_xi_rows))
         for v in range(nv):
             for k in range(N + 1):
@@ -939,9 +968,20 @@ def build_data(st: _Structure, params: LocalProblemParams, d: dict, relax: bool)
     if not relax and st.xi_box is None:
         ub_xi = np.tile(p.xi_v_h, (st.N + 1, 1))
         ub_xi[1:] *= 1.0 - p.xi_v_plan_margin  # plans keep a margin; k = 0 is the measurement
-        row_ub[st.R_xi[nom]] = ub_xi
-        if p.xi_v_symmetric:
-            row_lb[st.R_xi[nom]] = -ub_xi
+        ub_nom = np.broadcast_to(ub_xi, (len(nom),) + ub_xi.shape).copy()
+        lb_nom = -ub_nom if p.xi_v_symmetric else np.full_like(ub_nom, -_INF)
+        if p.drop_implied_xi_rows and len(nom):
+            # a (16c)(16d) row at k >= 1 that every input sequence within the input box keeps
+            # (its exact range, reachable_outputs_linear) cuts nothing off: left free, so the
+            # reduced LP drops it (on the px4-sih-accel belief every such row, 2/3 of the LP)
+            c, half = reachable_outputs_linear(p.model, st.xi_C, X0[nom], N, p.a_nominal_m_s2)
+            tol = 1e-9 * (1.0 + np.abs(ub_nom))
+            implied = (c + half[None] <= ub_nom - tol) & (c - half[None] >= lb_nom + tol)
+            implied[:, 0] = False  # k = 0 checks the measured state
+            ub_nom[implied] = _INF
+            lb_nom[implied] = -_INF
+        row_ub[st.R_xi[nom]] = ub_nom
+        row_lb[st.R_xi[nom]] = lb_nom
     elif not relax:
         lo_b, hi_b = st.xi_box
         # k = 0 is the measured speed: outside the box, P_i(t) is infeasible (HiGHS's primal
@@ -1699,8 +1739,9 @@ class LocalProblem:
                     if rule == "first":  # first fractional disjunction (pair-major, k up)
                         best_g = mem
                         break
-                    if rule == "earliest":  # earliest step over all disjunctions
+                    if rule in ("earliest", "latest"):  # earliest (latest) step over all
                         kk = float(data.free_steps[mem[0]])
+                        kk = -kk if rule == "latest" else kk
                         if kk < best_val:
                             best_g, best_val = mem, kk
                         continue

@@ -1,0 +1,138 @@
+"""P_i(t) on a belief model with extra (lag, delay) states (issues 10, 12): the exact reachable
+ranges under the input box, the (16c)(16d) rows they imply (left out of the LP), and the
+answers against plain HiGHS on instances the robust scheme solves in flight."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.local_problem import (
+    LocalProblem,
+    build_data,
+    reachable_intervals_linear,
+    reachable_outputs_linear,
+    validate_input,
+)
+from companion.robust import InnerLoop, axis_model
+from companion.robust_design import full_model
+from tools.bench_milp import belief_instances
+
+TS = 0.2
+N = 10
+A_MAX = 0.61
+# the px4-sih-accel identification (delay 0.111 s, tau 0.049 s, drag 0.56/s) and a pure lag
+MODELS = {
+    "px4": full_model(axis_model(TS, InnerLoop(delay_s=0.111, tau_s=0.049, drag_per_s=0.56)), 2),
+    "lag": full_model(axis_model(TS, InnerLoop(tau_s=0.3)), 2),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_reachable_ranges_contain_every_sampled_trajectory_and_are_attained(name):
+    """Random and bang-bang input sequences within the box stay inside the ranges (fails if
+    they were too tight); the sequence u_j = a_max sign(row of C A^(k-1-j) B) reaches the
+    upper end (fails if they were loose)."""
+    model = MODELS[name]
+    nx = model.n_states
+    rng = np.random.default_rng(3)
+    C = rng.normal(size=(5, nx))  # arbitrary outputs, e.g. (16c) rows on the augmented state
+    x0 = rng.normal(size=(4, nx))
+    centre, half = reachable_outputs_linear(model, C, x0, N, A_MAX)
+    lo_p, hi_p = reachable_intervals_linear(model, x0, N, A_MAX)
+    for m in range(len(x0)):
+        for trial in range(300):
+            if trial % 2:
+                U = rng.uniform(-A_MAX, A_MAX, (N, model.n_inputs))
+            else:
+                U = A_MAX * rng.choice([-1.0, 1.0], (N, model.n_inputs))
+            X = model.rollout(x0[m], U)
+            Y = X @ C.T
+            assert np.all(Y <= centre[m] + half + 1e-9)
+            assert np.all(Y >= centre[m] - half - 1e-9)
+            assert np.all(X[:, :2] <= hi_p[m] + 1e-9) and np.all(X[:, :2] >= lo_p[m] - 1e-9)
+    # attained: the maximiser of row r at step k, simulated (not the formula)
+    for k in (1, 4, N):
+        for r in range(C.shape[0]):
+            U = np.zeros((N, model.n_inputs))
+            for j in range(k):
+                g = C[r] @ np.linalg.matrix_power(model.A, k - 1 - j) @ model.B
+                U[j] = A_MAX * np.sign(g)
+            y = C[r] @ model.rollout(x0[0], U)[k]
+            assert y == pytest.approx(centre[0, k, r] + half[k, r], abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def px4_instances():
+    return belief_instances("px4", 40, seed=1, duration_s=24.0)
+
+
+def test_every_dropped_xi_row_holds_for_the_worst_input_sequence(px4_instances):
+    """A (16c)(16d) row left out of the LP holds for every input sequence in the box: checked
+    for its own worst case (the bang-bang maximiser and minimiser, simulated), per vehicle."""
+    params, insts = px4_instances
+    prob = LocalProblem(params, 2, 0)
+    st = prob.st
+    H = params.xi_v_H
+    n = params.n_axes
+    n_dropped = n_kept = 0
+    model = params.model
+    for inp in insts[:15]:
+        d = validate_input(params, inp)
+        data = build_data(st, params, d, bool(inp.relax_xi_v))
+        X0 = np.vstack([d["x_self"][None], d["x_neighbours"]])
+        for v in range(st.nv):
+            if v > 0 and d["emergency"][v - 1]:
+                continue
+            for k in range(1, params.horizon + 1):
+                for r in range(H.shape[0]):
+                    row = st.R_xi[v, k, r]
+                    if data.row_ub[row] < np.inf:
+                        n_kept += 1
+                        continue
+                    n_dropped += 1
+                    for sg in (1.0, -1.0):
+                        U = np.zeros((params.horizon, n))
+                        for j in range(k):
+                            G = np.linalg.matrix_power(model.A, k - 1 - j) @ model.B
+                            U[j] = sg * params.a_nominal_m_s2 * np.sign(H[r] @ G[n:])
+                        y = H[r] @ model.rollout(X0[v], U)[k, n:]
+                        assert abs(y) <= params.xi_v_h[r] + 1e-9, (v, k, r, y)
+    assert n_dropped > 0  # the test is not vacuous on this belief
+
+
+def test_belief_instances_same_answers_as_plain_highs(px4_instances):
+    """Instances of the robust scheme on the px4 belief (delay, lag and drag states): the fast
+    path (implied rows dropped, pruning, reduced LP, own B&B) against plain HiGHS on the full
+    structure with every row and every binary free: same verdicts and optima."""
+    params, insts = px4_instances
+    params = dataclasses.replace(params, mip_rel_gap=0.0)
+    fast = LocalProblem(params, 2, 0)
+    keep_rows = LocalProblem(dataclasses.replace(params, drop_implied_xi_rows=False), 2, 0)
+    plain = LocalProblem(
+        dataclasses.replace(
+            params, drop_implied_xi_rows=False, prune=False, lp_dive=False, reduced_lp=False
+        ),
+        2,
+        0,
+    )
+    n_cmp = 0
+    rows_fast, rows_keep = [], []
+    for inp in insts[:25]:
+        ra = fast.solve(inp)
+        rows_fast.append(fast.h.getNumRow())
+        rk = keep_rows.solve(inp)
+        rows_keep.append(keep_rows.h.getNumRow())
+        rb = plain.solve(inp)
+        assert ra.status is rb.status is rk.status
+        if ra.feasible:
+            n_cmp += 1
+            assert ra.objective == pytest.approx(rb.objective, rel=1e-6, abs=1e-6)
+            assert rk.objective == pytest.approx(rb.objective, rel=1e-6, abs=1e-6)
+            # the plan satisfies every (16c) row, also the ones left out of the LP
+            V = ra.states_self[1:, params.n_axes :]
+            assert np.all(np.abs(V @ params.xi_v_H.T) <= params.xi_v_h + 1e-6)
+    assert n_cmp >= 20
+    assert np.median(rows_fast) < 0.6 * np.median(rows_keep)
