@@ -69,15 +69,23 @@ def px4_instances():
     return belief_instances("px4", 40, seed=1, duration_s=24.0)
 
 
-def test_every_dropped_xi_row_holds_for_the_worst_input_sequence(px4_instances):
+@pytest.fixture(scope="module")
+def combined_instances():
+    """The combined rung's start (lag 0.3 s belief, 2 obstacles), where the (16c) rows bind."""
+    return belief_instances("combined", 15, seed=1, duration_s=6.0)
+
+
+@pytest.mark.parametrize("which", ["px4_instances", "combined_instances"])
+def test_every_dropped_xi_row_holds_for_the_worst_input_sequence(which, request):
     """A (16c)(16d) row left out of the LP holds for every input sequence in the box: checked
-    for its own worst case (the bang-bang maximiser and minimiser, simulated), per vehicle."""
-    params, insts = px4_instances
-    prob = LocalProblem(params, 2, 0)
+    for its own worst case (the bang-bang maximiser and minimiser, simulated), per vehicle;
+    and some kept rows are reached by theirs (the drop is not everything)."""
+    params, insts = request.getfixturevalue(which)
+    prob = LocalProblem(params, 2, len(insts[0].obstacles))
     st = prob.st
     H = params.xi_v_H
     n = params.n_axes
-    n_dropped = n_kept = 0
+    n_dropped = n_kept = n_reached = 0
     model = params.model
     for inp in insts[:15]:
         d = validate_input(params, inp)
@@ -89,18 +97,23 @@ def test_every_dropped_xi_row_holds_for_the_worst_input_sequence(px4_instances):
             for k in range(1, params.horizon + 1):
                 for r in range(H.shape[0]):
                     row = st.R_xi[v, k, r]
-                    if data.row_ub[row] < np.inf:
-                        n_kept += 1
-                        continue
-                    n_dropped += 1
+                    worst = 0.0
                     for sg in (1.0, -1.0):
                         U = np.zeros((params.horizon, n))
                         for j in range(k):
                             G = np.linalg.matrix_power(model.A, k - 1 - j) @ model.B
                             U[j] = sg * params.a_nominal_m_s2 * np.sign(H[r] @ G[n:])
                         y = H[r] @ model.rollout(X0[v], U)[k, n:]
-                        assert abs(y) <= params.xi_v_h[r] + 1e-9, (v, k, r, y)
+                        worst = max(worst, abs(y))
+                    if data.row_ub[row] < np.inf:
+                        n_kept += 1
+                        n_reached += worst > params.xi_v_h[r]
+                        continue
+                    n_dropped += 1
+                    assert worst <= params.xi_v_h[r] + 1e-9, (v, k, r, worst)
     assert n_dropped > 0  # the test is not vacuous on this belief
+    if which == "combined_instances":
+        assert n_reached > 0
 
 
 def test_belief_instances_same_answers_as_plain_highs(px4_instances):
