@@ -21,7 +21,14 @@ Formulation (the only place where each constraint family lives is
   ``(1 - xi_v_plan_margin) h`` for the planned k >= 1 (a margin against lag and delay; k = 0 is a
   check of the measured speed, as the paper writes ``k >= 0``). A box Xi_v (every row of H on
   one axis: the per-axis design of ``sets.py``) is the same set as column bounds on the planned
-  velocities plus a check of the measured one, and is written that way (no rows).
+  velocities plus a check of the measured one, and is written that way (no rows). Over a
+  belief model's augmented state (issue 10: rows on velocity, lag and delay states, ranged
+  ``-h <= H x <= h`` with ``xi_v_symmetric``) a row at k >= 1 that every input sequence in the
+  box keeps is left out (``drop_implied_xi_rows``): its exact range under the input box is the
+  free response plus ``a_nom`` times the absolute impulse-response sum of the row
+  (:func:`reachable_outputs_linear`, the support function of the reachable set, no LP), so the
+  feasible set is unchanged. On the px4-sih-accel belief every such row is implied (1500 -> 480
+  LP rows), on the combined rung's a third.
 * A neighbour in emergency (logic state 1, the ELSE branch of (16)) is predicted by the emergency
   controller ``u = -K (x - r_e)`` (4): its states and inputs are rolled out with ``A - B K`` and
   fixed through ``lb = ub``; its (16d) rows and obstacle rows are switched off.
@@ -48,6 +55,11 @@ Formulation (the only place where each constraint family lives is
   impossible: ``b_s`` fixed to 0 and its row switched off; if some side has ``L_s >= c`` the
   pair/step is guaranteed: one such side (the right-of-way one if possible) is fixed to 1, the
   others to 0, ``eps`` to 0, the rows switched off. Only the rest are free binaries.
+* Slack rows (``eps_strengthening``), one per pair/step with a free side that its reach can
+  meet only with the slack (``2 hw <= U_s < c``): ``d_safe eps >= sum_s (c - U_s)+ b_s``. Every
+  integer point satisfies it (the side's row with ``b_s = 1`` and ``sigma d <= U_s``), so the
+  MILP is unchanged; the LP relaxation can no longer pick such a side fractionally without
+  paying for its slack (root bound of the pinned px4 formation 104 -> 108 of an optimum 120).
 * Costs (1-norms through auxiliaries ``t >= +-(e)``; the inputs themselves are split
   ``u = u+ - u-``, both >= 0 and weighted, so that the input effort needs no row): formation
   flying
@@ -83,8 +95,10 @@ what HiGHS's own presolve would do, without losing the simplex hot start. Then
    lower bound, and the answer if its free binaries are integral;
 2. rounding: each free disjunction takes its largest side; the LP with those sides fixed is a
    feasible point; if it is within ``mip_rel_gap`` of the bound it is optimal: done;
-3. otherwise a depth-first branch and bound on the disjunctions (children = the sides of the
-   first fractional disjunction, HiGHS as the LP solver, pruning at ``mip_rel_gap``), up to
+3. otherwise a branch and bound on the disjunctions (children = the sides of the most
+   undecided fractional disjunction, the one whose largest side value is smallest: on the belief
+   sets half the LPs of taking the first one; HiGHS as the LP solver, depth-first until an
+   incumbent, then best-first, pruning at ``mip_rel_gap``), up to
    ``max_bnb_lps`` LPs; beyond that HiGHS MIP is run from the incumbent (or, without one, from
    the shifted previous plan offered through ``setSolution``).
 

@@ -8,7 +8,7 @@ Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import highspy
 import numpy as np
@@ -265,6 +265,9 @@ class Structure:
         # (16a)(16b) with (19)-(21): sigma (p_v - p_w)_a + d_safe eps - M b >= L
         self.R_pair = new_rows((npair, N, ns))
         self.R_pair_sum = new_rows((npair, N))
+        # the slack a side needs (valid inequality, per instance): d_safe eps - sum_s kappa_s b_s
+        # >= 0, kappa_s = c - U_s > 0 for a side that its reach U_s can only meet with eps > 0
+        self.R_pair_eps = new_rows((npair, N))
         for pi, (v, w) in enumerate(self.pairs):
             for k in range(N):
                 for s in range(ns):
@@ -275,6 +278,8 @@ class Structure:
                     put(row, self.EPS[pi, k], p.d_safe_m)
                     put(row, self.BP[pi, k, s], -1.0)  # -M, set per solve
                     put(self.R_pair_sum[pi, k], self.BP[pi, k, s], 1.0)
+                    put(self.R_pair_eps[pi, k], self.BP[pi, k, s], -1.0)  # -kappa, set per solve
+                put(self.R_pair_eps[pi, k], self.EPS[pi, k], p.d_safe_m)
         # obstacles: sigma p_a - M b >= L
         self.R_obs = new_rows((nv, n_obs, N, ns))
         self.R_obs_sum = new_rows((nv, n_obs, N))
@@ -322,6 +327,10 @@ class InstanceData:
     free_steps: np.ndarray  # (f,) step index (k - 1) of each free binary
     integrality: np.ndarray | None = None  # (ncol,) for the MIP: free binaries only
     x0_outside_xi: bool = False  # a measured nominal speed outside a box Xi_v: infeasible
+    # -kappa entries of the slack rows R_pair_eps of free binaries (rows active this instance)
+    kappa_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    kappa_cols: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    kappa_vals: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _templates(
@@ -447,7 +456,11 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
     glo = traj_lo.min(axis=(0, 1))
     ghi = traj_hi.max(axis=(0, 1))
 
-    def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None):
+    kap_r: list[np.ndarray] = []
+    kap_c: list[np.ndarray] = []
+    kap_v: list[np.ndarray] = []
+
+    def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None, eps_rows=None):
         """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
         nonlocal n_free, n_groups
         if not p.reachable_big_m:
@@ -501,6 +514,21 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
         rows_c.append(rows[free])
         cols_c.append(bcols[free])
         vals_c.append(-M[free])
+        if eps_rows is not None and p.eps_strengthening and p.d_safe_m > 0:
+            # A free side whose reachable upper value U_s stays below c can hold only with the
+            # slack: b_s = 1 needs d_safe eps >= c - U_s. With exactly one side per step,
+            # d_safe eps >= sum_s (c - U_s)+ b_s is valid for every integer point (the same
+            # MILP) and cuts off fractional points that pick such a side without paying for
+            # its slack (the root LP bound of the pinned px4 formation rose by about half of
+            # its gap to the optimum).
+            kappa = np.where(free, np.maximum(c_req - U, 0.0), 0.0)
+            live = (kappa > 1e-9).any(axis=2)
+            if live.any():
+                row_lb[eps_rows[live]] = 0.0
+                sel = free & live[..., None]
+                kap_r.append(np.broadcast_to(eps_rows[..., None], L.shape)[sel])
+                kap_c.append(bcols[sel])
+                kap_v.append(-kappa[sel])
         grp = n_groups + np.arange(L.shape[0] * L.shape[1]).reshape(L.shape[0], L.shape[1])
         grp_c.append(np.broadcast_to(grp[..., None], L.shape)[free])
         stp_c.append(np.broadcast_to(np.arange(L.shape[1])[None, :, None], L.shape)[free])
@@ -546,6 +574,7 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 st.R_pair_sum[act],
                 None if pref is None else pref[act],
                 st.EPS[act],
+                st.R_pair_eps[act],
             )
         off = np.flatnonzero(both_em)
         if len(off):  # two emergency neighbours: nothing to decide
@@ -602,6 +631,9 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
         groups,
         steps,
         x0_outside_xi=x0_outside,
+        kappa_rows=np.concatenate(kap_r) if kap_r else np.zeros(0, dtype=int),
+        kappa_cols=np.concatenate(kap_c) if kap_c else np.zeros(0, dtype=int),
+        kappa_vals=np.concatenate(kap_v) if kap_v else np.zeros(0),
     )
 
 

@@ -197,6 +197,12 @@ class LocalProblem:
             lo, hi = A.indptr[c], A.indptr[c + 1]
             big_m_pos[c] = lo + int(np.flatnonzero(A.indices[lo:hi] == r)[0])
         self._big_m_pos = big_m_pos
+        kappa_pos = np.full(st.ncol, -1, dtype=np.int64)  # each pair binary in its slack row
+        eps_rows = np.broadcast_to(st.R_pair_eps[..., None], st.BP.shape)
+        for r, c in zip(eps_rows.ravel().tolist(), st.BP.ravel().tolist(), strict=True):
+            lo, hi = A.indptr[c], A.indptr[c + 1]
+            kappa_pos[c] = lo + int(np.flatnonzero(A.indices[lo:hi] == r)[0])
+        self._kappa_pos = kappa_pos
 
     _STATE = ("h", "_kc", "_pos", "_xf", "_last_integ", "_presolve_now")
 
@@ -224,12 +230,10 @@ class LocalProblem:
         if len(changed):
             h.changeColsCost(len(changed), changed, data.cost[changed])
             self._last_cost = data.cost
-        for r, c, v in zip(
-            data.coeff_rows.tolist(),
-            data.coeff_cols.tolist(),
-            data.coeff_vals.tolist(),
-            strict=True,
-        ):
+        rows = np.concatenate([data.coeff_rows, data.kappa_rows]).tolist()
+        cols = np.concatenate([data.coeff_cols, data.kappa_cols]).tolist()
+        vals = np.concatenate([data.coeff_vals, data.kappa_vals]).tolist()
+        for r, c, v in zip(rows, cols, vals, strict=True):
             h.changeCoeff(r, c, v)
 
     def _load_reduced(self, data: InstanceData) -> bool:
@@ -244,6 +248,7 @@ class LocalProblem:
         st = self.st
         vals = self._A.data.copy()
         vals[self._big_m_pos[data.coeff_cols]] = data.coeff_vals
+        vals[self._kappa_pos[data.kappa_cols]] = data.kappa_vals
         fixed = data.col_lb == data.col_ub
         xf = np.where(fixed, data.col_lb, 0.0)
         act = np.bincount(self._A_row, weights=vals * xf[self._A_col], minlength=st.nrow)
@@ -278,9 +283,10 @@ class LocalProblem:
                 self._red_cost = cost
             h.changeObjectiveOffset(offset)
             self.n_reduced_updates += 1
-            mr = self._pos_r[data.coeff_rows].tolist()
-            mc = self._pos[data.coeff_cols].tolist()
-            for r, c, v in zip(mr, mc, data.coeff_vals.tolist(), strict=True):
+            mr = self._pos_r[np.concatenate([data.coeff_rows, data.kappa_rows])].tolist()
+            mc = self._pos[np.concatenate([data.coeff_cols, data.kappa_cols])].tolist()
+            mv = np.concatenate([data.coeff_vals, data.kappa_vals]).tolist()
+            for r, c, v in zip(mr, mc, mv, strict=True):
                 h.changeCoeff(r, c, v)
             self._xf = xf
             return True

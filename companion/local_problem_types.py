@@ -117,7 +117,7 @@ class LocalProblemParams:
     lp_dive: bool = True  # LP bound + rounding before branch and bound
     lp_presolve: bool = False  # presolve for the re-solved LPs (off: simplex hot start)
     root_lp_presolve: bool = False  # presolve for the root LP (helped the full model only)
-    branching: str = "earliest"  # disjunction choice in the B&B: first|earliest|undecided|decided
+    branching: str = "undecided"  # disjunction choice in the B&B: first|earliest|undecided|decided
     search: str = "hybrid"  # own B&B node order: depth | hybrid (best-first after an incumbent)
     max_bnb_lps: int = 400  # own disjunctive branch and bound; beyond: HiGHS MIP (0 = off)
     xi_v_plan_margin: float = 0.0  # planned speeds (k >= 1) inside (1 - margin) Xi_v
@@ -129,6 +129,8 @@ class LocalProblemParams:
     xi_v_symmetric: bool = False
     # (16c)(16d) rows that the input box alone implies (exact reachable ranges) are left out
     drop_implied_xi_rows: bool = True
+    # the slack each free pair side needs (d_safe eps >= sum (c - U_s)+ b_s), a valid row
+    eps_strengthening: bool = True
 
     def __post_init__(self) -> None:
         n = self.model.n_axes

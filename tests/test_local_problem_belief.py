@@ -66,7 +66,7 @@ def test_reachable_ranges_contain_every_sampled_trajectory_and_are_attained(name
 
 @pytest.fixture(scope="module")
 def px4_instances():
-    return belief_instances("px4", 40, seed=1, duration_s=24.0)
+    return belief_instances("px4", 40, seed=1, duration_s=40.0)
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +126,12 @@ def test_belief_instances_same_answers_as_plain_highs(px4_instances):
     keep_rows = LocalProblem(dataclasses.replace(params, drop_implied_xi_rows=False), 2, 0)
     plain = LocalProblem(
         dataclasses.replace(
-            params, drop_implied_xi_rows=False, prune=False, lp_dive=False, reduced_lp=False
+            params,
+            drop_implied_xi_rows=False,
+            eps_strengthening=False,
+            prune=False,
+            lp_dive=False,
+            reduced_lp=False,
         ),
         2,
         0,
@@ -149,3 +154,36 @@ def test_belief_instances_same_answers_as_plain_highs(px4_instances):
             assert np.all(np.abs(V @ params.xi_v_H.T) <= params.xi_v_h + 1e-6)
     assert n_cmp >= 20
     assert np.median(rows_fast) < 0.6 * np.median(rows_keep)
+
+
+@pytest.mark.parametrize("which", ["px4_instances", "combined_instances"])
+def test_slack_rows_hold_at_the_optimum_found_without_them(which, request):
+    """The slack rows d_safe eps >= sum_s (c - U_s)+ b_s are valid: the optimum of P_i(t)
+    without them (plain HiGHS, every binary free) satisfies every one of them (fails if
+    kappa overstated what a side needs), and with them the optimum is the same."""
+    params, insts = request.getfixturevalue(which)
+    params = dataclasses.replace(params, mip_rel_gap=0.0)
+    o = len(insts[0].obstacles)
+    plain = LocalProblem(
+        dataclasses.replace(params, eps_strengthening=False, prune=False, lp_dive=False), 2, o
+    )
+    fast = LocalProblem(params, 2, o)
+    st = fast.st
+    n_rows = 0
+    for inp in insts:
+        ref = plain.solve(inp)
+        res = fast.solve(inp)
+        assert res.status is ref.status
+        if not ref.feasible:
+            continue
+        assert res.objective == pytest.approx(ref.objective, rel=1e-6, abs=1e-6)
+        d = validate_input(params, inp)
+        data = build_data(st, params, d, bool(inp.relax_xi_v))
+        pi, k, s = np.unravel_index(data.kappa_cols - st.BP.flat[0], st.BP.shape)
+        lhs = {}
+        for r, a, b, c, v in zip(data.kappa_rows, pi, k, s, data.kappa_vals, strict=True):
+            lhs.setdefault(r, params.d_safe_m * ref.slacks[a, b])
+            lhs[r] += v * ref.binaries_pairs[a, b, c]  # v = -kappa
+        n_rows += len(lhs)
+        assert all(val >= -1e-7 for val in lhs.values()), lhs
+    assert n_rows > 0
