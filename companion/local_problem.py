@@ -150,6 +150,25 @@ shifted previous plan as a MIP start does not pay (see tools/bench_milp.py and t
 report); declaring fixed binaries continuous: within the noise (kept, the LP steps need it).
 Exactly-one-side is noise for HiGHS alone but makes the own B&B's children a partition.
 
+Third series (issues 10 and 12, the belief model; ``python3 -m tools.bench_milp --set all``,
+200 instances per set recorded once with the previous code and solved by both, random order,
+min of 3 passes, time limit off, wall time with Python; 2-core Xeon under load 4-5 from other
+sessions; ms p50 / p95 / max; docs/bench_milp_belief.md has the details):
+
+=================================================  ============  =============  ==============
+variant (cumulative)                               paper (nx 4)  combined (6)   px4 belief (8)
+=================================================  ============  =============  ==============
+11 as above (first fractional disjunction)         3.2/14.8/39   4.1/19.6/46    8.5/454/1167
+12 + (16c)(16d) rows the input box implies: out    (no rows)     rows 936->770  rows 1500->480
+13 + slack rows, most undecided disjunction first  3.2/13.9/31   4.0/12.4/30    4.3/48/108
+=================================================  ============  =============  ==============
+
+B&B LPs mean / p95 (deterministic): paper 4.5/20 -> 3.4/18, combined 2.6/18 -> 1.6/10, px4
+18.2/90 -> 5.1/40. Row 12 alone cut the HiGHS p50 on px4 from 5.2 to 3.0 ms, with the same LPs.
+The px4 tail (17 of 200 above 20 ms) is the join of the small triangle along the zone boundary:
+two pair disjunctions undecided at about 9 steps each, and a root gap that is temporal (each step's
+big-M row is already the hull of its disjunction over the reachable box).
+
 Pure: arrays in, arrays out; the solver time limit is the only clock (inside HiGHS).
 """
 
