@@ -56,6 +56,7 @@ __all__ = [
     "bench_belief",
     "belief_instances",
     "belief_scenario",
+    "time_instances",
     "paper_params",
     "paper_instances",
     "BELIEF_SETS",
@@ -142,13 +143,19 @@ def _summary(times_s: list[float], gaps: list[float]) -> dict:
 
 
 def bench_milp(
-    n_instances: int = 200, quick: bool = False, seed: int = 0, **param_overrides
+    n_instances: int = 200,
+    quick: bool = False,
+    seed: int = 0,
+    belief_sets: tuple[str, ...] = (),
+    **param_overrides,
 ) -> dict:
     """Run the benchmark; returns a dict (prints nothing).
 
     Keys: ``reused``, ``fresh``, ``cvxpy`` (each p50_ms, p95_ms, max_ms, mean_gap, n),
     ``milp_p95_ms`` (reused), ``milp_vs_cvxpy_ratio`` (cvxpy p50 / reused p50 on the same
-    instances), ``statuses`` (reused: counts), ``n_binaries``, ``mean_free_binaries``.
+    instances), ``statuses`` (reused: counts), ``n_binaries``, ``mean_free_binaries``; with
+    ``belief_sets`` (e.g. ``BELIEF_SETS``) also ``belief``: :func:`bench_belief` of each set
+    (without the per-instance lists), ``n_instances`` each.
     """
     if quick:
         n_instances = min(n_instances, 40)
@@ -185,7 +192,12 @@ def bench_milp(
     reused = _summary(t_reused, g_reused)
     same = _summary(t_reused[:n_cvx], [])
     cvx = _summary(t_cvx, [])
+    belief = {}
+    for name in belief_sets:
+        r = bench_belief(name, n_instances, seed)
+        belief[name] = {k: v for k, v in r.items() if k not in ("times_ms", "objectives")}
     return {
+        **({"belief": belief} if belief else {}),
         "reused": reused,
         "fresh": _summary(t_fresh, g_fresh),
         "cvxpy": cvx,
