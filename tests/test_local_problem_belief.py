@@ -141,6 +141,10 @@ def test_belief_instances_same_answers_as_plain_highs(px4_instances):
     for inp in insts[:25]:
         ra = fast.solve(inp)
         rows_fast.append(fast.h.getNumRow())
+        again = fast.solve(inp)  # the reduced LP updated in place (same columns and rows)
+        assert again.status is ra.status
+        if ra.feasible:
+            assert again.objective == pytest.approx(ra.objective, rel=1e-7, abs=1e-7)
         rk = keep_rows.solve(inp)
         rows_keep.append(keep_rows.h.getNumRow())
         rb = plain.solve(inp)
@@ -154,6 +158,7 @@ def test_belief_instances_same_answers_as_plain_highs(px4_instances):
             assert np.all(np.abs(V @ params.xi_v_H.T) <= params.xi_v_h + 1e-6)
     assert n_cmp >= 20
     assert np.median(rows_fast) < 0.6 * np.median(rows_keep)
+    assert fast.n_reduced_updates >= 10
 
 
 @pytest.mark.parametrize("which", ["px4_instances", "combined_instances"])
