@@ -25,9 +25,9 @@ boxes, ranged (16c) rows over the augmented state), with the scheme's own parame
   state (p, v, a) per axis. The pre-flight check refuses its start speed (outside the robust
   Xi_v, BENCHMARKS.md), so it is flown without the check: the instances are what the scheme
   solves then, emergencies included.
-* ``px4``: configs/launch_three_px4.toml, whose belief is the px4-sih-accel identification
-  (delay 0.111 s, tau 0.049 s, drag 0.56/s): belief state (p, v, a, one delay buffer) per axis,
-  3 vehicles, no obstacle.
+* ``px4``: configs/launch_three_px4.toml with its plant pinned to the px4-sih-accel
+  identification (delay 0.111 s, tau 0.049 s, drag 0.56/s; the companions believe the plant):
+  belief state (p, v, a, one delay buffer) per axis, 3 vehicles, no obstacle.
 
 The solver limit is lifted during the collection (10 s, as bench_robustness does), so the
 instances do not depend on the machine's speed. Each instance is timed with the time limit
@@ -222,8 +222,17 @@ def belief_scenario(instance_set: str, duration_s: float = 40.0) -> Scenario:
 
         return rung_scenario("combined", duration_s)  # time_limit_s = 10 s there
     if instance_set == "px4":
-        sc = load_scenario(ROOT / "configs" / "launch_three_px4.toml")
-        return dataclasses.replace(sc, rhc=dataclasses.replace(sc.rhc, time_limit_s=10.0))
+        import tomllib
+
+        from companion.config import parse_scenario
+
+        path = ROOT / "configs" / "launch_three_px4.toml"
+        d = tomllib.loads(path.read_text())
+        # pinned to the px4-sih-accel identification, so the set stays the same when the
+        # config moves to another preset
+        d.setdefault("plant", {})["preset"] = "px4-sih-accel"
+        d["rhc"]["time_limit_s"] = 10.0
+        return parse_scenario(d, f"{path} (plant px4-sih-accel)")
     raise ValueError(f"unknown instance set {instance_set!r}; expected one of {BELIEF_SETS}")
 
 
