@@ -373,10 +373,18 @@ def centralized_markdown(res: dict) -> str:
     return head + body
 
 
+# the local problem's code: the package module and the modules split from it
+_LP_GLOB = "companion/local_problem*.py"
+
+
+def _local_problem_files() -> list:
+    return sorted((ROOT / "companion").glob("local_problem*.py"))
+
+
 def _local_problem_rev() -> str:
     try:
         return subprocess.run(
-            ["git", "log", "-1", "--format=%h", "--", "companion/local_problem.py"],
+            ["git", "log", "-1", "--format=%h", "--", _LP_GLOB],
             cwd=ROOT,
             capture_output=True,
             text=True,
@@ -387,18 +395,20 @@ def _local_problem_rev() -> str:
 
 
 def _local_problem_state() -> dict:
-    """Commit of companion/local_problem.py, whether the working tree differs from it, and the
-    file's content hash (the code actually imported)."""
+    """Commit of the local problem's modules, whether the working tree differs from it, and
+    their content hash (the code actually imported)."""
     import hashlib
 
-    f = ROOT / "companion" / "local_problem.py"
     dirty = subprocess.run(
-        ["git", "diff", "--quiet", "--", "companion/local_problem.py"], cwd=ROOT, check=False
+        ["git", "diff", "--quiet", "--", _LP_GLOB], cwd=ROOT, check=False
     ).returncode
+    h = hashlib.sha256()
+    for f in _local_problem_files():
+        h.update(f.read_bytes())
     return {
         "commit": _local_problem_rev(),
         "working_tree_modified": bool(dirty),
-        "sha256_12": hashlib.sha256(f.read_bytes()).hexdigest()[:12],
+        "sha256_12": h.hexdigest()[:12],
     }
 
 
