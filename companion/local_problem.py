@@ -153,7 +153,7 @@ Exactly-one-side is noise for HiGHS alone but makes the own B&B's children a par
 Third series (issues 10 and 12, the belief model; ``python3 -m tools.bench_milp --set all``,
 200 instances per set recorded once with the previous code and solved by both, random order,
 min of 3 passes, time limit off, wall time with Python; 2-core Xeon under load 4-5 from other
-sessions; ms p50 / p95 / max; docs/bench_milp_belief.md has the details):
+sessions; ms p50 / p95 / max; BENCHMARKS.md, "Local MILP on the belief model", has the details):
 
 =================================================  ============  =============  ==============
 variant (cumulative)                               paper (nx 4)  combined (6)   px4 belief (8)
