@@ -93,3 +93,25 @@ def test_errors_name_the_file_and_the_key(edit, key):
     with pytest.raises(ConfigError) as e:
         parse_scenario(d, "bad.toml")
     assert str(e.value).startswith(f"bad.toml: {key}")
+
+
+def test_drag_feedforward_comes_with_the_velff_preset_and_is_checked():
+    d = _doc()  # feet
+    d["plant"] = {"preset": "px4-sih-velff"}
+    s = parse_scenario(d, "x.toml")
+    ident = IDENTIFIED_BELIEFS["px4-sih-velff"]
+    assert s.belief.drag_ff_per_s == ident["drag_ff_per_s"] > 0
+    assert s.belief.drag_ff_quad_per_m == ident["drag_ff_quad_per_m"] > 0
+    # given in [model] it overrides, in the file's units (1/ft for the quadratic term)
+    d["model"]["drag_feedforward"] = 0.3
+    d["model"]["drag_feedforward_quad"] = 0.1
+    s = parse_scenario(d, "x.toml")
+    assert s.belief.drag_ff_per_s == 0.3
+    assert s.belief.drag_ff_quad_per_m == pytest.approx(0.1 / FT)
+    # other presets send no feed-forward
+    d2 = _doc()
+    d2["plant"] = {"preset": "px4-sih-accel"}
+    assert parse_scenario(d2, "x.toml").belief.drag_ff_per_s == 0.0
+    d["model"]["drag_feedforward"] = -0.1
+    with pytest.raises(ConfigError, match=r"x\.toml.*model\.drag_feedforward"):
+        parse_scenario(d, "x.toml")
