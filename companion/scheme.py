@@ -229,6 +229,7 @@ class VehicleScheme:
             scenario, self.design, peer_velocity_resolution_m_s, self.robust if active else None
         )
         self.cache = cache if cache is not None else LocalProblemCache(self.params)
+        self._detour_cache: LocalProblemCache | None = None  # see _cache_for
         self.n_axes = self.design.model.n_axes
         # robust mode: the belief state's estimator, the nominal state z, tube re-anchors
         self.estimator = Estimator(self.robust.filt, self.n_axes) if active else None
@@ -525,7 +526,7 @@ class VehicleScheme:
         warm = self._prev if nb_ids == self._prev_neighbours else None
 
         # 2)-4) solve; feasible -> nominal, anything else -> emergency
-        res = self.cache.solve(inp, warm_start=warm)
+        res = self._cache_for(directive).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -592,7 +593,7 @@ class VehicleScheme:
         )
         nb_ids = inp.neighbour_ids
         warm = self._prev if nb_ids == self._prev_neighbours else None
-        res = self.cache.solve(inp, warm_start=warm)
+        res = self._cache_for(directive).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -616,6 +617,24 @@ class VehicleScheme:
         return self._solved(
             t_s, u, reason, res, nxt[:n], stale, directive, np.array(nxt, dtype=float)
         )
+
+    def _cache_for(self, directive) -> LocalProblemCache:
+        """The models to solve this step's P_i(t) with: the scheme's own, or, while a recovery
+        waypoint re-aims P_i(t), the same problem without formation keeping.
+
+        Formation keeping ``w_fk |(p_i - p_j) - (s_i - s_j)|_1`` with the re-aimed slots of
+        :meth:`_detour` asks for ``p_i - p_j = wp - (r + s_j)``: a vehicle going round a peer
+        whose neighbours lag behind their slots is pulled back by their lag, and, as its corner
+        is a corner of a peer's zone, by twice any step back of that peer; the peers' own P_j(t)
+        pull them after it in turn. Measured (bench_liveness 6-vehicle run 5): three vehicles
+        flew away from their slots at full speed for 20 s. A vehicle that leaves the formation
+        to go round has no formation to keep: only its own aim and the neighbours' (whose
+        predictions still aim at their slots) remain. Every constraint is unchanged."""
+        if directive is None or directive.waypoint_m is None:
+            return self.cache
+        if self._detour_cache is None:
+            self._detour_cache = LocalProblemCache(replace(self.params, w_formation_keeping=0.0))
+        return self._detour_cache
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
         """Aim P_i(t) at a waypoint: a reference at ``wp`` moving with the formation (the corners
