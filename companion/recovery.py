@@ -120,6 +120,10 @@ _OBSTACLE_INSIDE_TOL_M = 0.25
 _LEFT_PENALTY = 0.15
 # a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
 _PUSH_GAP_M = 1.0
+# a moving slot inside an obstacle is aimed at where it comes out, this far ahead at most [s]
+_AIM_AHEAD_S = 30.0
+# an obstacle detour starts when the slot error did not shrink by this over this [m, s]
+_CLOSING_M, _CLOSING_S = 0.1, 1.0
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,56 @@ class DeadlockRecovery:
 
     def goal(self, vid: int, t_s: float) -> np.ndarray:
         return self.r0 + self.rv * t_s + self.slots[vid]
+
+    def aim(self, vid: int, t_s: float) -> np.ndarray:
+        """Where ``vid`` should head for: its slot, or, while a moving slot is inside an
+        (enlarged) obstacle, the slot when it comes out of it again (first 0.5 s sample within
+        ``_AIM_AHEAD_S``). Aimed at the slot itself, the nearest free point is behind the
+        obstacle, where the vehicle waits while the formation flies on (measured: 34 m behind,
+        which takes 80 s to catch up at the closing speed v_max - |v_r|); the slot's exit is
+        where it will be met."""
+        g = self.goal(vid, t_s)
+        if not np.any(self.rv != 0.0) or not self._in_obstacle(g):
+            return g
+        for tau in np.arange(0.5, _AIM_AHEAD_S + 1e-9, 0.5):
+            q = g + self.rv * tau
+            if not self._in_obstacle(q):
+                return q
+        return g
+
+    def _in_obstacle(self, q: np.ndarray) -> bool:
+        q2 = np.asarray(q[:2], float)
+        m = self.obs_margin
+        return any(
+            np.all(q2 > ob[0][:2] - m) and np.all(q2 < ob[1][:2] + m) for ob in self.obstacles
+        )
+
+    def _not_closing(self, t_s: float) -> bool:
+        """The own slot error did not shrink by ``_CLOSING_M`` over the last ``_CLOSING_S``.
+        With an obstacle in the straight way this tells the local minimum behind it (the
+        vehicle waits, its error grows with the formation's motion) from a vehicle that goes
+        round by P_i(t) alone (the paper preset's outer vehicles slide along the towers:
+        detouring them by the corners cost 8 s)."""
+        h = self._hist.get(self.own_id)
+        if not h or t_s - h[0][0] < _CLOSING_S - 1e-9:
+            return False
+        old = next(e for tt, e in reversed(h) if tt <= t_s - _CLOSING_S + 1e-9)
+        return old - h[-1][1] < _CLOSING_M
+
+    def _obstacle_in_way(self, p: np.ndarray, goal: np.ndarray) -> bool:
+        """Whether an (enlarged) obstacle covers the straight way p -> goal: the short horizon's
+        1-norm cost then has its minimum behind the obstacle (a local minimum: the vehicle
+        stops there while the formation flies on)."""
+        p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
+        tol = _OBSTACLE_INSIDE_TOL_M
+        m = self.obs_margin
+        for ob in self.obstacles:
+            lo, hi = ob[0][:2] - m + tol, ob[1][:2] + m - tol
+            if np.all(p2 > lo) and np.all(p2 < hi):
+                continue
+            if segment_hits_box(p2, g2, lo, hi):
+                return True
+        return False
 
     def _record(self, vid: int, t_s: float, err: float) -> None:
         h = self._hist.setdefault(vid, deque(maxlen=self._maxlen))
@@ -487,7 +541,7 @@ class DeadlockRecovery:
         gets going at once instead of waiting for an episode that would never start."""
         own = self.own_id
         others = self._others(own, (), pos)
-        goal = self.goal(own, t_s)
+        goal = self.aim(own, t_s)
         if self._detouring and self._stalled(self._detour_hist, t_s):
             # the detour's way did not shorten over a window (peers detouring round each other
             # can chase each other's corners): give it up, and leave it to the episodes
@@ -496,7 +550,8 @@ class DeadlockRecovery:
         if t_s < self._solo_cooldown_until:
             return d
         if not self._detouring:
-            if not self._pushing(pos[own], goal, others):
+            behind = self._obstacle_in_way(pos[own], goal) and self._not_closing(t_s)
+            if not (behind or self._pushing(pos[own], goal, others)):
                 return d
             self._detour_hist.clear()
         wp = self.waypoint(pos[own], goal, [], others)
@@ -540,7 +595,7 @@ class DeadlockRecovery:
             later = self._order[self._turn + 1 :]
             holding = [pos[v] for v in later if v in pos]
             err = self.way_length(
-                pos[mover], self.goal(mover, t_s), holding, self._others(mover, later, pos)
+                pos[mover], self.aim(mover, t_s), holding, self._others(mover, later, pos)
             )
             self._turn_hist.append((t_s, err))
             done = (
@@ -572,7 +627,7 @@ class DeadlockRecovery:
         holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
         wp = self.waypoint(
             pos[mover],
-            self.goal(mover, t_s),
+            self.aim(mover, t_s),
             [pos[v] for v in holding],
             self._others(mover, holding, pos),
         )
