@@ -122,6 +122,7 @@ _LEFT_PENALTY = 0.15
 _PUSH_GAP_M = 1.0
 # a moving slot inside an obstacle is aimed at where it comes out, this far ahead at most [s]
 _AIM_AHEAD_S = 30.0
+_EXIT_FREE_S = 3.0  # ... and stays out of every obstacle for this long
 # an obstacle detour starts when the slot error did not shrink by this over this [m, s]
 _CLOSING_M, _CLOSING_S = 0.1, 1.0
 
@@ -207,13 +208,19 @@ class DeadlockRecovery:
         obstacle, where the vehicle waits while the formation flies on (measured: 34 m behind,
         which takes 80 s to catch up at the closing speed v_max - |v_r|); the slot's exit is
         where it will be met."""
-        g = self.goal(vid, t_s)
+        return self._exit_ahead(self.goal(vid, t_s))
+
+    def _exit_ahead(self, g: np.ndarray) -> np.ndarray:
+        """``g`` (a point moving with the formation), or where it comes out of the obstacle
+        that covers it (see :meth:`aim`)."""
         if not np.any(self.rv != 0.0) or not self._in_obstacle(g):
             return g
-        for tau in np.arange(0.5, _AIM_AHEAD_S + 1e-9, 0.5):
-            q = g + self.rv * tau
-            if not self._in_obstacle(q):
-                return q
+        taus = np.arange(0.5, _AIM_AHEAD_S + 1e-9, 0.5)
+        free = [not self._in_obstacle(g + self.rv * tau) for tau in taus]
+        for k, tau in enumerate(taus):
+            # out for good: not just in a gap between two obstacles (the aim would jump)
+            if all(free[k : k + int(_EXIT_FREE_S / 0.5) + 1]):
+                return g + self.rv * tau
         return g
 
     def _in_obstacle(self, q: np.ndarray) -> bool:
@@ -455,7 +462,12 @@ class DeadlockRecovery:
             k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
             if np.linalg.norm(nodes[k] - self._wp) < 1e-6 and k in cands:
                 far = np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m
-                if far and cost(k) <= 1.1 * cost(best):
+                # a corner whose next node is already in sight is passed: going there
+                # straight is shorter (the aim moves on with the formation, so the mover
+                # settles beyond the corner and never comes within the clearance of it)
+                nxt = int(prev[k])
+                passed = nxt >= 0 and visible(p2, nodes[nxt])
+                if far and not passed and cost(k) <= 1.1 * cost(best):
                     best = k
         if best == 1 and np.allclose(g2, goal[:2]):
             self._wp = None
@@ -620,7 +632,13 @@ class DeadlockRecovery:
             here = self.r0 + self.rv * t_s + self._hold_pos
             if np.any(self.rv != 0.0):
                 # the formation moves: hold the place in it (P_i(t) aimed there, with every
-                # constraint), not in the ground frame, which would leave the holder behind
+                # constraint), not in the ground frame, which would leave the holder behind;
+                # round an obstacle that the place moves through (measured: a holder waited
+                # 16 s behind one, and fell 20 m behind the formation)
+                aim = self._exit_ahead(here)
+                if aim is not here or self._obstacle_in_way(pos[self.own_id], aim):
+                    wp = self.waypoint(pos[self.own_id], aim, [], [])
+                    here = aim if wp is None else wp
                 return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
             return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
