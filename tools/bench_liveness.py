@@ -15,6 +15,13 @@ bisection). Nothing can be faster (Xi_v (7) caps the speed lower still, 1.49 m/s
 the preset against 2.03 m/s nominal); a ratio of 1 is out of reach of any planner that has to
 go round others.
 
+A second, tighter bound (:func:`lower_bound_axis_s`) applies the speed cap P_i(t) really has,
+per axis (the nominal box and Xi_v), from the initial speed: a vehicle whose slot is ahead in
+the direction of flight closes in at ``v_axis - |v_r|`` only. Some random runs cannot be
+finished in 90 s by any planner (12-vehicle runs 1 and 3: 90 s and 110 s); ``reachable``
+counts the runs whose axis bound plus the hold time fits in the run, and
+``completion_reachable`` is the completion among those.
+
 Seeds: campaign seed 1111 (6), 1212 (12), 2020 (20); run k uses the generator of
 ``tools.montecarlo_cmd.run_seed_sequence(seed, k)``.
 """
@@ -104,6 +111,71 @@ def lower_bound_s(s) -> float:
     return worst
 
 
+def axis_speed_limits_m_s(s, design=None) -> np.ndarray:
+    """Largest speed per axis that any plan of P_i(t) can have, (n_axes,) [m/s]: the nominal box
+    (2) intersected with Xi_v (16c), which every planned velocity (k >= 0) must satisfy, by LP
+    over Xi_v = {H v <= h} (exact for a polytope Xi_v, not only for a box)."""
+    from scipy.optimize import linprog
+
+    from companion.sets import design_sets
+
+    design = design if design is not None else design_sets(s)
+    n = s.model.dimensions
+    H, h = design.xi_v.H, design.xi_v.h
+    v_nom = s.limits.v_nominal_m_s
+    out = np.full(n, v_nom)
+    for a in range(n):
+        for sign in (1.0, -1.0):
+            c = np.zeros(n)
+            c[a] = -sign
+            r = linprog(c, A_ub=H, b_ub=h, bounds=[(-v_nom, v_nom)] * n, method="highs")
+            if r.status == 0:
+                out[a] = min(out[a], abs(float(r.x[a])))
+    return out
+
+
+def lower_bound_axis_s(s, design=None) -> float:
+    """Tighter lower bound, per axis: the largest over vehicles and axes of the earliest time at
+    which the axis distance to the moving slot can be covered from the initial speed at the
+    nominal acceleration up to :func:`axis_speed_limits_m_s`. Each axis is a necessary
+    condition on its own, so the maximum over axes is still a lower bound. It is the one a
+    planner with this Xi_v can approach: a vehicle whose slot is ahead of it in the direction
+    of flight closes in at ``v_axis - |v_r|`` only (0.5 m/s in 12-vehicle run 3), where
+    :func:`lower_bound_s` credits the initial speed on top of the full nominal speed."""
+    n = s.model.dimensions
+    a_max = s.limits.a_nominal_m_s2
+    vlim = axis_speed_limits_m_s(s, design)
+    tol = s.sim.formation_tolerance_m
+    r0 = s.formation.reference_start_m[:n]
+    rv = s.formation.reference_velocity_m_s[:n]
+    worst = 0.0
+    for k, v in enumerate(s.vehicles):
+        p0 = v.position_m[:n]
+        slot = r0 + s.formation.slots_m[k][:n]
+        for a in range(n):
+            # start at the initial speed (towards the slot, credited whichever its sign), speed
+            # up at a_max to the cap: no plan is faster than that cap, whatever it starts at
+            v0 = abs(float(v.velocity_m_s[a]))
+            vm = max(float(vlim[a]), v0)
+
+            def reach(t, vm=vm, v0=v0):
+                ta = (vm - v0) / a_max
+                if t <= ta:
+                    return v0 * t + 0.5 * a_max * t * t
+                return v0 * ta + 0.5 * a_max * ta * ta + vm * (t - ta)
+
+            lo, hi = 0.0, 1e4
+            for _ in range(60):
+                t = 0.5 * (lo + hi)
+                # "in formation" is an error within the tolerance: that much less to go
+                if reach(t) >= abs(float(slot[a] + rv[a] * t - p0[a])) - tol:
+                    hi = t
+                else:
+                    lo = t
+            worst = max(worst, hi)
+    return worst
+
+
 def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
     from companion.team import run_team, summarize
 
@@ -113,12 +185,15 @@ def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
     summ = summarize(run)
     tf = summ["time_to_formation_s"]
     lb = lower_bound_s(s)
+    lb_axis = lower_bound_axis_s(s, run.design)
     return {
         "vehicles": n_vehicles,
         "run": k,
         "time_to_formation_s": tf,
         "lower_bound_s": round(lb, 2),
         "ratio": None if tf is None else round(tf / max(lb, 1e-6), 2),
+        "lower_bound_axis_s": round(lb_axis, 2),
+        "ratio_axis": None if tf is None else round(tf / max(lb_axis, 1e-6), 2),
         "collisions": summ["collisions"],
         "obstacle_intrusions": summ["obstacle_intrusions"],
         "emergency_events": summ["emergency_events"],
@@ -132,8 +207,17 @@ def _pct(xs, q):
     return None if not xs else round(float(np.percentile(xs, q)), 1)
 
 
+def _ratio(rows: list[dict], key: str, q: float):
+    xs = [r[key] for r in rows if r.get(key) is not None]
+    return None if not xs else round(float(np.percentile(xs, q)), 2)
+
+
+HOLD_S = 2.0  # the preset's formation_hold_s: a run needs bound + hold <= DURATION_S
+
+
 def summarize_rows(rows: list[dict]) -> dict:
     done = [r for r in rows if r["time_to_formation_s"] is not None]
+    reach = [r for r in rows if r.get("lower_bound_axis_s", 0.0) + HOLD_S <= DURATION_S]
     tf = [r["time_to_formation_s"] for r in done]
     ratio = [r["ratio"] for r in done]
     return {
@@ -144,6 +228,11 @@ def summarize_rows(rows: list[dict]) -> dict:
         "formation_p95_s": _pct(tf, 95),
         "ratio_p50": None if not ratio else round(float(np.percentile(ratio, 50)), 2),
         "ratio_p95": None if not ratio else round(float(np.percentile(ratio, 95)), 2),
+        "ratio_axis_p50": _ratio(done, "ratio_axis", 50),
+        "ratio_axis_p95": _ratio(done, "ratio_axis", 95),
+        # runs that any planner with this Xi_v could finish in the run's time (bound + hold)
+        "reachable": len(reach),
+        "completion_reachable": round(sum(r in done for r in reach) / max(len(reach), 1), 3),
         "recoveries_per_run": round(float(np.mean([r["recoveries"] for r in rows])), 2)
         if rows
         else None,
@@ -158,9 +247,10 @@ def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> d
     runs = runs or ({6: 3, 12: 1, 20: 0} if quick else {6: 12, 12: 5, 20: 3})
     out: dict = {"duration_s": DURATION_S, "seeds": SEEDS, "sizes": {}}
     table = [
-        "| vehicles | runs | completion | formation p50 / p95 | ratio to bound p50 / p95 "
-        "| recoveries / run | collisions |",
-        "|---|---|---|---|---|---|---|",
+        "| vehicles | runs | completion | reachable runs: completion | formation p50 / p95 "
+        "| ratio to bound p50 / p95 | ratio to axis bound p50 / p95 | recoveries / run "
+        "| collisions |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for nv, count in runs.items():
         if count <= 0:
@@ -176,8 +266,10 @@ def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> d
         out["sizes"][str(nv)] = {"summary": summ, "rows": rows}
         table.append(
             f"| {nv} | {summ['runs']} | {100 * summ['completion']:.0f} % | "
+            f"{summ['reachable']}: {100 * summ['completion_reachable']:.0f} % | "
             f"{summ['formation_p50_s']} / {summ['formation_p95_s']} s | "
-            f"{summ['ratio_p50']} / {summ['ratio_p95']} | {summ['recoveries_per_run']} | "
+            f"{summ['ratio_p50']} / {summ['ratio_p95']} | "
+            f"{summ['ratio_axis_p50']} / {summ['ratio_axis_p95']} | {summ['recoveries_per_run']} | "
             f"{summ['collisions']} |"
         )
     out["table"] = "\n".join(table)
