@@ -123,6 +123,9 @@ _PUSH_GAP_M = 1.0
 # a moving slot inside an obstacle is aimed at where it comes out, this far ahead at most [s]
 _AIM_AHEAD_S = 30.0
 _EXIT_FREE_S = 3.0  # ... and stays out of every obstacle for this long
+# roundabout (see DeadlockRecovery._roundabout_of): smallest cluster, aim this far ahead
+_ROUND_MIN = 3
+_ROUND_STEP_RAD = np.pi / 4
 # an obstacle detour starts when the slot error did not shrink by this over this [m, s]
 _CLOSING_M, _CLOSING_S = 0.1, 1.0
 
@@ -195,6 +198,9 @@ class DeadlockRecovery:
         self._detouring = False  # a solo detour runs (see _solo_detour)
         self._solo_cooldown_until = -np.inf  # no solo detour before (one gave up)
         self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
+        # roundabout episode (see _roundabout_step): centre at its start, start time, radius
+        self._round: tuple[np.ndarray, float, float] | None = None
+        self._round_out = False  # the own vehicle has left the roundabout
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -527,6 +533,8 @@ class DeadlockRecovery:
         return d
 
     def _episode_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
+        if self._order and self._round is not None:
+            return self._roundabout_step(t_s, pos)
         if self._order:
             self._merge_stuck(t_s, pos)
             return self._in_episode(t_s, pos)
@@ -541,6 +549,10 @@ class DeadlockRecovery:
         self._turn, self._turn_start = 0, t_s
         self._turn_hist.clear()
         self._hold_pos = None
+        self._round = self._roundabout_of(members, pos, t_s)
+        self._round_out = False
+        if self._round is not None:
+            return self._roundabout_step(t_s, pos)
         return self._in_episode(t_s, pos)
 
     def _solo_detour(
@@ -591,7 +603,63 @@ class DeadlockRecovery:
                     members.add(v)
                     self._turn_holders = None  # the mover's blockers are judged anew
 
+    def _roundabout_of(
+        self, members: list[int], pos: Mapping[int, np.ndarray], t_s: float
+    ) -> tuple[np.ndarray, float, float] | None:
+        """(centre, start time, radius) of a roundabout for a stuck cluster that meets in a
+        crossing, else None (the one-after-the-other episode).
+
+        A crossing: at least ``_ROUND_MIN`` members, and every member's straight way to its
+        goal passes within a zone contact ``2 hw + d_safe`` of the members' centroid (they
+        all want to go through the same place: head-on swaps, crossings, antipodal circle
+        swaps). One at a time, each mover goes round the zones of all the holders, which
+        cover the centre (measured: 20-25 s a turn in the four-way crossing). The radius
+        leaves a zone contact plus the clearance between neighbours on the circle."""
+        if len(members) < _ROUND_MIN:
+            return None
+        P = np.array([pos[m][:2] for m in members], float)
+        c = P.mean(axis=0)
+        reach = 2 * self.hw + self.d_safe
+        for m, p in zip(members, P, strict=True):
+            g = self.aim(m, t_s)[:2]
+            lo, hi = c - reach, c + reach
+            if not segment_hits_box(p, g, lo, hi):
+                return None
+        k = len(members)
+        r_min = (reach + self.cfg.clearance_m) / (2.0 * np.sin(np.pi / k))
+        r = max(r_min, float(np.mean(np.linalg.norm(P - c, axis=1))))
+        return c, t_s, r
+
+    def _roundabout_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
+        """Every member circulates round the centre in the same sense (counter-clockwise
+        seen from above, north up: the right-hand rule of a roundabout), aiming
+        ``_ROUND_STEP_RAD`` ahead on the circle, and leaves it for good as soon as its
+        straight way to its goal is free of the zones of the other members (P_i(t) with
+        every constraint flies it; the others stay neighbours). Each member decides only
+        for itself, from the centre that all computed from the same data; the episode ends
+        when the own vehicle is out or at the timeout (then the ordinary rules resume)."""
+        c0, t0, r = self._round
+        own = self.own_id
+        p = np.asarray(pos[own][:2], float)
+        goal = self.aim(own, t_s)
+        if not self._round_out:
+            others = [pos[m][:2] for m in self._order if m != own and m in pos]
+            hw2 = 2 * self.hw
+            free = not any(segment_hits_box(p, goal[:2], q - hw2, q + hw2) for q in others)
+            if free:
+                self._round_out = True
+        if self._round_out or t_s - t0 > 2.0 * self.cfg.turn_timeout_s:
+            self._end_episode(t_s)
+            return _NORMAL
+        c = c0 + self.rv[:2] * (t_s - t0)
+        d = p - c
+        ang = float(np.arctan2(d[1], d[0])) - _ROUND_STEP_RAD  # NED: minus = counter-clockwise
+        wp = np.array(goal, dtype=float)
+        wp[:2] = c + r * np.array([np.cos(ang), np.sin(ang)])
+        return RecoveryDirective(Directive.MOVE, self.episodes, self._order, waypoint_m=wp)
+
     def _end_episode(self, t_s: float) -> None:
+        self._round = None
         self._order = ()
         self._hold_pos = None
         self._cooldown_until = t_s + self.cfg.cooldown_s
