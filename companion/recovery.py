@@ -609,7 +609,8 @@ class DeadlockRecovery:
         """(centre, start time, radius) of a roundabout for a stuck cluster that meets in a
         crossing, else None (the one-after-the-other episode).
 
-        A crossing: at least ``_ROUND_MIN`` members, and every member's straight way to its
+        A crossing: at least ``_ROUND_MIN`` members with disjoint zones (stalled at zone
+        contact, not tangled), and every member's straight way to its
         goal passes within a zone contact ``2 hw + d_safe`` of the members' centroid (they
         all want to go through the same place: head-on swaps, crossings, antipodal circle
         swaps). One at a time, each mover goes round the zones of all the holders, which
@@ -618,6 +619,9 @@ class DeadlockRecovery:
         if len(members) < _ROUND_MIN:
             return None
         P = np.array([pos[m][:2] for m in members], float)
+        gap = np.max(np.abs(P[:, None, :] - P[None, :, :]), axis=2)
+        if np.min(gap[~np.eye(len(members), dtype=bool)]) < 2 * self.hw:
+            return None  # tangled (zones overlap): no room to circulate, one at a time
         c = P.mean(axis=0)
         reach = 2 * self.hw + self.d_safe
         for m, p in zip(members, P, strict=True):
