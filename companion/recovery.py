@@ -460,7 +460,18 @@ class DeadlockRecovery:
                 c *= 1.0 + _LEFT_PENALTY
             return c
 
-        cands = [k for k in range(1, len(nodes)) if np.isfinite(dist[k]) and visible(p2, nodes[k])]
+        def passed(k: int) -> bool:
+            # a corner whose next node is already in sight: going there straight is shorter
+            # (the left penalty alone would pick a corner behind the vehicle; the aim moves on
+            # with the formation, so the mover settles beyond a corner, never on it)
+            nxt = int(prev[k])
+            return k != 1 and nxt >= 0 and visible(p2, nodes[nxt])
+
+        cands = [
+            k
+            for k in range(1, len(nodes))
+            if np.isfinite(dist[k]) and visible(p2, nodes[k]) and not passed(k)
+        ]
         best = int(prev[0])
         if cands:
             best = min(cands, key=lambda k: (cost(k), k))
@@ -468,12 +479,7 @@ class DeadlockRecovery:
             k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
             if np.linalg.norm(nodes[k] - self._wp) < 1e-6 and k in cands:
                 far = np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m
-                # a corner whose next node is already in sight is passed: going there
-                # straight is shorter (the aim moves on with the formation, so the mover
-                # settles beyond the corner and never comes within the clearance of it)
-                nxt = int(prev[k])
-                passed = nxt >= 0 and visible(p2, nodes[nxt])
-                if far and not passed and cost(k) <= 1.1 * cost(best):
+                if far and cost(k) <= 1.1 * cost(best):
                     best = k
         if best == 1 and np.allclose(g2, goal[:2]):
             self._wp = None

@@ -120,9 +120,8 @@ def rows_round_obstacle():
 
 # ----------------------------------------------------------------------------------- tests
 # Each bound below was missed by the recovery before issue 11 (measured on the same scenarios:
-# "never" = not in formation by the end of the run); see BENCHMARKS.md's liveness section.
-# The cases marked xfail (strict: they fail the suite once they pass, so the mark must go)
-# are still open: the reason says what was measured.
+# "never" = not in formation by the end of the run); see BENCHMARKS.md's liveness section
+# and docs/LIVENESS.md for the mechanisms each case exercises.
 
 
 def test_head_on_swap_in_a_moving_formation():
@@ -139,32 +138,26 @@ def test_column_order_vehicle_behind_passes_instead_of_pushing():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="open: still one at a time round three holders (never by 60 s); a right-hand "
-    "detour behind merely slow peers did it in 21 s but cost the paper preset 7-10 s",
-)
 def test_four_way_crossing():
-    # before: one at a time round the three holders, about 20 s a turn (never by 60 s)
+    # before: one at a time round the three holders, about 20 s a turn (never by 60 s); the
+    # roundabout of companion/recovery.py: 23 s
     run, tf = fly(four_way())
-    assert tf is not None, "never in formation"
+    assert tf is not None and tf <= 30.0, tf
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="open: never by 90 s (before issue 11: never either)")
 def test_eight_vehicle_antipodal_circle_swap():
+    # before: never by 90 s; the roundabout: 63 s
     run, tf = fly(circle8())
-    assert tf is not None, "never in formation"
+    assert tf is not None and tf <= 75.0, tf
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True, reason="open: never by 60 s (45 s by a variant that hurt the preset)"
-)
 def test_paper_preset_with_vehicle_2_starting_0_3_m_west():
-    # before: vehicle 3 ended up behind vehicle 2 in one column and pushed it (never)
+    # before: vehicle 3 ended up behind vehicle 2 in one column and pushed it (never by 60 s);
+    # a detour without formation keeping (companion/scheme.py, _cache_for): 38 s
     run, tf = fly(preset_west())
-    assert tf is not None, "never in formation"
+    assert tf is not None and tf <= 45.0, tf
 
 
 @pytest.mark.slow
