@@ -43,6 +43,20 @@ makes it work while the formation moves:
   within two zones of a stalled peer) did the four-way crossing in 21 s but slowed the paper
   preset (28-31 s) or sent vehicles of its emergency variant chasing each other's corners.
 
+* **Obstacles** (docs/LIVENESS.md, rules 2-5). A moving slot inside an obstacle's margin is
+  aimed at where it comes out (:meth:`DeadlockRecovery.aim`); a vehicle whose straight way to
+  its aim crosses an obstacle while its slot error does not shrink gets the solo detour round
+  it; a holder whose place in a moving formation goes through an obstacle goes round it too;
+  a corner whose next node is in sight is never aimed at.
+* **Roundabout.** A stuck cluster of three or more with disjoint zones whose straight ways
+  all pass near its centroid (a crossing) circulates round the centroid, every member at
+  once, counter-clockwise seen from above; each leaves when its straight way is free of the
+  others' zones (:meth:`DeadlockRecovery._roundabout_step`).
+
+The scheme solves P_i(t) without formation keeping while a waypoint re-aims it
+(``VehicleScheme._cache_for``). docs/LIVENESS.md has the measured causes and the whole
+termination argument; the one below is that of the one-after-the-other rule.
+
 **Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
 latest and an episode has at most as many turns as members, so every episode ends; a new one
 needs a fresh full window of no progress after a cool-down, so episodes cannot chain without
