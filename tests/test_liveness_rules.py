@@ -159,3 +159,24 @@ def test_a_detour_solves_p_i_without_formation_keeping():
         for k in same
         if not hasattr(same[k], "A")
     )
+
+
+def test_a_vehicle_pushed_out_of_its_slot_is_not_stuck_at_once():
+    # at its slot for 2 s, then 2 m off it (a passing peer pushed it) and not moving: before,
+    # one window after the push the error "had not shrunk" and an episode began (the vehicle
+    # then went round its neighbours, 12 m off its slot: bench_liveness 6-vehicle run 19)
+    slots = {1: [0.0, 0.0], 2: [30.0, 0.0]}
+    rec = make(1, slots)  # window 2 s
+    peer = {2: np.array([30.0, 0.0])}
+    t = 0.0
+    for _ in range(10):
+        rec.update(t, np.array([0.0, 0.0]), peer)
+        t += 0.2
+    while t < 3.9:  # less than a window above the stuck error: no episode
+        rec.update(t, np.array([0.0, 2.0]), peer)
+        t += 0.2
+    assert rec.episodes == 0
+    while t < 5.0:  # a whole window off the slot without progress: a stall, as before
+        rec.update(t, np.array([0.0, 2.0]), peer)
+        t += 0.2
+    assert rec.episodes == 1
