@@ -283,24 +283,24 @@ class DeadlockRecovery:
 
     def _stalled(self, h: deque[tuple[float, float]], t_s: float) -> bool:
         """No progress of ``progress_m`` over the last window (needs a full window), with the
-        error above ``stuck_error_m`` all through it: a vehicle pushed out of its slot a moment
-        ago (its error grew from 0) is on its way back, not stuck (measured: such a vehicle
-        started an episode of its own and went round its neighbours, 12 m off its slot)."""
+        error above ``stuck_error_m`` at both ends of it: a vehicle pushed out of its slot a
+        moment ago (its error grew from 0) is on its way back, not stuck (measured: such a
+        vehicle started an episode of its own and went round its neighbours, 12 m off its
+        slot). Requiring it all through the window instead delayed the turns of the rows
+        case past its 80 s."""
         if not h or t_s - h[0][0] < self.cfg.window_s - 1e-9:
             return False
         cut = t_s - self.cfg.window_s + 1e-9
         old = None
-        low = np.inf
         for tt, e in h:  # time-ordered: the entries before the cut are at the left
-            if tt <= cut:
-                old = e
-                low = e
-            else:
-                low = min(low, e)
+            if tt > cut:
+                break
+            old = e
         if old is None:
             return False
         now = h[-1][1]
-        return low > self.cfg.stuck_error_m and old - now < self.cfg.progress_m
+        stuck = self.cfg.stuck_error_m
+        return old > stuck and now > stuck and old - now < self.cfg.progress_m
 
     def _cluster(self, stuck: set[int], pos: Mapping[int, np.ndarray]) -> list[int]:
         todo, seen = [self.own_id], {self.own_id}
