@@ -12,7 +12,9 @@ bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the obstacle alone, from
 its previous plan led to; 11 emergency events).
 
 Random states: the paper preset's parameters, one vehicle, a box obstacle, the slot behind
-it (so the plan presses towards the obstacle), velocities inside Xi_v, seeded.
+it (so the plan presses towards the obstacle), flying at the obstacle inside Xi_v, seeded
+(uniform states within 3 m of it: 1 of 184 feasible ones failed; these are the states that
+fail).
 """
 
 from dataclasses import replace
@@ -27,7 +29,7 @@ from companion.sets import design_sets
 
 BOX = np.array([[[3.0, -4.0], [6.0, 4.0]]])  # [m] north 3..6, east -4..4
 SLOT = np.array([12.0, 0.5])  # beyond the box
-SAMPLES = 200
+SAMPLES = 60
 
 
 def _setup():
@@ -61,10 +63,12 @@ def _next_step_failures(obstacles) -> tuple[int, int]:
     m = p.obstacle_margin_m
     vb = d.xi_v.box_bound_m_s
     feasible = failed = 0
+    face = BOX[0, 0, 0] - m  # the south face of the obstacle's margin
     for _ in range(SAMPLES):
-        # up to 3 m south of the obstacle's margin, any velocity inside Xi_v
-        pos = np.array([rng.uniform(BOX[0, 0, 0] - m - 3.0, BOX[0, 0, 0] - m), rng.uniform(-3, 3)])
-        x = np.concatenate([pos, rng.uniform(-1, 1, 2) * vb * 0.98])
+        # flying at it: 1.2-2.2 m short of the face, 70-98 % of the Xi_v bound towards it
+        pos = np.array([rng.uniform(face - 2.2, face - 1.2), rng.uniform(-3.0, 3.0)])
+        v = np.array([rng.uniform(0.7, 0.98) * vb[0], rng.uniform(-0.9, 0.9) * vb[1]])
+        x = np.concatenate([pos, v])
         res = cache.solve(_input(p, x, obstacles))
         if not res.feasible:
             continue
@@ -83,8 +87,8 @@ def test_shifted_plan_stays_feasible_without_obstacles():
 @pytest.mark.xfail(
     strict=True,
     reason="open: no braking terminal set in P_i(t) yet (docs/LIVENESS.md, section 4; needs "
-    "companion/local_problem.py): 1 of 184 feasible states here (seed 11; 3 of 176 with "
-    "seed 0) lead to an infeasible next step",
+    "companion/local_problem.py): 5 of 53 feasible states here lead to an infeasible next "
+    "step (the plan ends at the face still moving towards it)",
 )
 def test_shifted_plan_stays_feasible_next_to_an_obstacle():
     feasible, failed = _next_step_failures(BOX)
