@@ -147,7 +147,7 @@ def test_four_way_crossing():
 
 @pytest.mark.slow
 def test_eight_vehicle_antipodal_circle_swap():
-    # before: never by 90 s; the roundabout: 63 s
+    # before: never by 90 s; the roundabout: 62 s
     run, tf = fly(circle8())
     assert tf is not None and tf <= 75.0, tf
 
