@@ -43,6 +43,20 @@ makes it work while the formation moves:
   within two zones of a stalled peer) did the four-way crossing in 21 s but slowed the paper
   preset (28-31 s) or sent vehicles of its emergency variant chasing each other's corners.
 
+* **Obstacles** (docs/LIVENESS.md, rules 2-5). A moving slot inside an obstacle's margin is
+  aimed at where it comes out (:meth:`DeadlockRecovery.aim`); a vehicle whose straight way to
+  its aim crosses an obstacle while its slot error does not shrink gets the solo detour round
+  it; a holder whose place in a moving formation goes through an obstacle goes round it too;
+  a corner whose next node is in sight is never aimed at.
+* **Roundabout.** A stuck cluster of three or more with disjoint zones whose straight ways
+  all pass near its centroid (a crossing) circulates round the centroid, every member at
+  once, counter-clockwise seen from above; each leaves when its straight way is free of the
+  others' zones (:meth:`DeadlockRecovery._roundabout_step`).
+
+The scheme solves P_i(t) without formation keeping while a waypoint re-aims it
+(``VehicleScheme._cache_for``). docs/LIVENESS.md has the measured causes and the whole
+termination argument; the one below is that of the one-after-the-other rule.
+
 **Why it terminates, and where it progresses.** (a) Every turn ends by ``turn_timeout_s`` at the
 latest and an episode has at most as many turns as members, so every episode ends; a new one
 needs a fresh full window of no progress after a cool-down, so episodes cannot chain without
@@ -120,6 +134,14 @@ _OBSTACLE_INSIDE_TOL_M = 0.25
 _LEFT_PENALTY = 0.15
 # a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
 _PUSH_GAP_M = 1.0
+# a moving slot inside an obstacle is aimed at where it comes out, this far ahead at most [s]
+_AIM_AHEAD_S = 30.0
+_EXIT_FREE_S = 3.0  # ... and stays out of every obstacle for this long
+# roundabout (see DeadlockRecovery._roundabout_of): smallest cluster, aim this far ahead
+_ROUND_MIN = 3
+_ROUND_STEP_RAD = np.pi / 4
+# an obstacle detour starts when the slot error did not shrink by this over this [m, s]
+_CLOSING_M, _CLOSING_S = 0.1, 1.0
 
 
 @dataclass(frozen=True)
@@ -190,18 +212,82 @@ class DeadlockRecovery:
         self._detouring = False  # a solo detour runs (see _solo_detour)
         self._solo_cooldown_until = -np.inf  # no solo detour before (one gave up)
         self._detour_hist: deque[tuple[float, float]] = deque(maxlen=maxlen)  # its way length
+        # roundabout episode (see _roundabout_step): centre at its start, start time, radius
+        self._round: tuple[np.ndarray, float, float] | None = None
+        self._round_out = False  # the own vehicle has left the roundabout
 
     # ------------------------------------------------------------------------------ helpers
 
     def goal(self, vid: int, t_s: float) -> np.ndarray:
         return self.r0 + self.rv * t_s + self.slots[vid]
 
+    def aim(self, vid: int, t_s: float) -> np.ndarray:
+        """Where ``vid`` should head for: its slot, or, while a moving slot is inside an
+        (enlarged) obstacle, the slot when it comes out of it again (first 0.5 s sample within
+        ``_AIM_AHEAD_S``). Aimed at the slot itself, the nearest free point is behind the
+        obstacle, where the vehicle waits while the formation flies on (measured: 34 m behind,
+        which takes 80 s to catch up at the closing speed v_max - |v_r|); the slot's exit is
+        where it will be met."""
+        return self._exit_ahead(self.goal(vid, t_s))
+
+    def _exit_ahead(self, g: np.ndarray) -> np.ndarray:
+        """``g`` (a point moving with the formation), or where it comes out of the obstacle
+        that covers it (see :meth:`aim`)."""
+        if not np.any(self.rv != 0.0) or not self._in_obstacle(g):
+            return g
+        taus = np.arange(0.5, _AIM_AHEAD_S + 1e-9, 0.5)
+        free = [not self._in_obstacle(g + self.rv * tau) for tau in taus]
+        for k, tau in enumerate(taus):
+            # out for good: not just in a gap between two obstacles (the aim would jump)
+            if all(free[k : k + int(_EXIT_FREE_S / 0.5) + 1]):
+                return g + self.rv * tau
+        return g
+
+    def _in_obstacle(self, q: np.ndarray) -> bool:
+        q2 = np.asarray(q[:2], float)
+        m = self.obs_margin
+        return any(
+            np.all(q2 > ob[0][:2] - m) and np.all(q2 < ob[1][:2] + m) for ob in self.obstacles
+        )
+
+    def _not_closing(self, t_s: float) -> bool:
+        """The own slot error did not shrink by ``_CLOSING_M`` over the last ``_CLOSING_S``.
+        With an obstacle in the straight way this tells the local minimum behind it (the
+        vehicle waits, its error grows with the formation's motion) from a vehicle that goes
+        round by P_i(t) alone (the paper preset's outer vehicles slide along the towers:
+        detouring them by the corners cost 8 s)."""
+        h = self._hist.get(self.own_id)
+        if not h or t_s - h[0][0] < _CLOSING_S - 1e-9:
+            return False
+        old = next(e for tt, e in reversed(h) if tt <= t_s - _CLOSING_S + 1e-9)
+        return old - h[-1][1] < _CLOSING_M
+
+    def _obstacle_in_way(self, p: np.ndarray, goal: np.ndarray) -> bool:
+        """Whether an (enlarged) obstacle covers the straight way p -> goal: the short horizon's
+        1-norm cost then has its minimum behind the obstacle (a local minimum: the vehicle
+        stops there while the formation flies on)."""
+        p2, g2 = np.asarray(p[:2], float), np.asarray(goal[:2], float)
+        tol = _OBSTACLE_INSIDE_TOL_M
+        m = self.obs_margin
+        for ob in self.obstacles:
+            lo, hi = ob[0][:2] - m + tol, ob[1][:2] + m - tol
+            if np.all(p2 > lo) and np.all(p2 < hi):
+                continue
+            if segment_hits_box(p2, g2, lo, hi):
+                return True
+        return False
+
     def _record(self, vid: int, t_s: float, err: float) -> None:
         h = self._hist.setdefault(vid, deque(maxlen=self._maxlen))
         h.append((t_s, err))
 
     def _stalled(self, h: deque[tuple[float, float]], t_s: float) -> bool:
-        """No progress of ``progress_m`` over the last window (needs a full window)."""
+        """No progress of ``progress_m`` over the last window (needs a full window), with the
+        error above ``stuck_error_m`` at both ends of it: a vehicle pushed out of its slot a
+        moment ago (its error grew from 0) is on its way back, not stuck (measured: such a
+        vehicle started an episode of its own and went round its neighbours, 12 m off its
+        slot). Requiring it all through the window instead delayed the turns of the rows
+        case past its 80 s."""
         if not h or t_s - h[0][0] < self.cfg.window_s - 1e-9:
             return False
         cut = t_s - self.cfg.window_s + 1e-9
@@ -213,7 +299,8 @@ class DeadlockRecovery:
         if old is None:
             return False
         now = h[-1][1]
-        return now > self.cfg.stuck_error_m and old - now < self.cfg.progress_m
+        stuck = self.cfg.stuck_error_m
+        return old > stuck and now > stuck and old - now < self.cfg.progress_m
 
     def _cluster(self, stuck: set[int], pos: Mapping[int, np.ndarray]) -> list[int]:
         todo, seen = [self.own_id], {self.own_id}
@@ -393,7 +480,18 @@ class DeadlockRecovery:
                 c *= 1.0 + _LEFT_PENALTY
             return c
 
-        cands = [k for k in range(1, len(nodes)) if np.isfinite(dist[k]) and visible(p2, nodes[k])]
+        def passed(k: int) -> bool:
+            # a corner whose next node is already in sight: going there straight is shorter
+            # (the left penalty alone would pick a corner behind the vehicle; the aim moves on
+            # with the formation, so the mover settles beyond a corner, never on it)
+            nxt = int(prev[k])
+            return k != 1 and nxt >= 0 and visible(p2, nodes[nxt])
+
+        cands = [
+            k
+            for k in range(1, len(nodes))
+            if np.isfinite(dist[k]) and visible(p2, nodes[k]) and not passed(k)
+        ]
         best = int(prev[0])
         if cands:
             best = min(cands, key=lambda k: (cost(k), k))
@@ -461,6 +559,8 @@ class DeadlockRecovery:
         return d
 
     def _episode_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
+        if self._order and self._round is not None:
+            return self._roundabout_step(t_s, pos)
         if self._order:
             self._merge_stuck(t_s, pos)
             return self._in_episode(t_s, pos)
@@ -475,6 +575,10 @@ class DeadlockRecovery:
         self._turn, self._turn_start = 0, t_s
         self._turn_hist.clear()
         self._hold_pos = None
+        self._round = self._roundabout_of(members, pos, t_s)
+        self._round_out = False
+        if self._round is not None:
+            return self._roundabout_step(t_s, pos)
         return self._in_episode(t_s, pos)
 
     def _solo_detour(
@@ -487,7 +591,7 @@ class DeadlockRecovery:
         gets going at once instead of waiting for an episode that would never start."""
         own = self.own_id
         others = self._others(own, (), pos)
-        goal = self.goal(own, t_s)
+        goal = self.aim(own, t_s)
         if self._detouring and self._stalled(self._detour_hist, t_s):
             # the detour's way did not shorten over a window (peers detouring round each other
             # can chase each other's corners): give it up, and leave it to the episodes
@@ -496,7 +600,8 @@ class DeadlockRecovery:
         if t_s < self._solo_cooldown_until:
             return d
         if not self._detouring:
-            if not self._pushing(pos[own], goal, others):
+            behind = self._obstacle_in_way(pos[own], goal) and self._not_closing(t_s)
+            if not (behind or self._pushing(pos[own], goal, others)):
                 return d
             self._detour_hist.clear()
         wp = self.waypoint(pos[own], goal, [], others)
@@ -524,7 +629,67 @@ class DeadlockRecovery:
                     members.add(v)
                     self._turn_holders = None  # the mover's blockers are judged anew
 
+    def _roundabout_of(
+        self, members: list[int], pos: Mapping[int, np.ndarray], t_s: float
+    ) -> tuple[np.ndarray, float, float] | None:
+        """(centre, start time, radius) of a roundabout for a stuck cluster that meets in a
+        crossing, else None (the one-after-the-other episode).
+
+        A crossing: at least ``_ROUND_MIN`` members with disjoint zones (stalled at zone
+        contact, not tangled), and every member's straight way to its
+        goal passes within a zone contact ``2 hw + d_safe`` of the members' centroid (they
+        all want to go through the same place: head-on swaps, crossings, antipodal circle
+        swaps). One at a time, each mover goes round the zones of all the holders, which
+        cover the centre (measured: 20-25 s a turn in the four-way crossing). The radius
+        leaves a zone contact plus the clearance between neighbours on the circle."""
+        if len(members) < _ROUND_MIN:
+            return None
+        P = np.array([pos[m][:2] for m in members], float)
+        gap = np.max(np.abs(P[:, None, :] - P[None, :, :]), axis=2)
+        if np.min(gap[~np.eye(len(members), dtype=bool)]) < 2 * self.hw:
+            return None  # tangled (zones overlap): no room to circulate, one at a time
+        c = P.mean(axis=0)
+        reach = 2 * self.hw + self.d_safe
+        for m, p in zip(members, P, strict=True):
+            g = self.aim(m, t_s)[:2]
+            lo, hi = c - reach, c + reach
+            if not segment_hits_box(p, g, lo, hi):
+                return None
+        k = len(members)
+        r_min = (reach + self.cfg.clearance_m) / (2.0 * np.sin(np.pi / k))
+        r = max(r_min, float(np.mean(np.linalg.norm(P - c, axis=1))))
+        return c, t_s, r
+
+    def _roundabout_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
+        """Every member circulates round the centre in the same sense (counter-clockwise
+        seen from above, north up: the right-hand rule of a roundabout), aiming
+        ``_ROUND_STEP_RAD`` ahead on the circle, and leaves it for good as soon as its
+        straight way to its goal is free of the zones of the other members (P_i(t) with
+        every constraint flies it; the others stay neighbours). Each member decides only
+        for itself, from the centre that all computed from the same data; the episode ends
+        when the own vehicle is out or at the timeout (then the ordinary rules resume)."""
+        c0, t0, r = self._round
+        own = self.own_id
+        p = np.asarray(pos[own][:2], float)
+        goal = self.aim(own, t_s)
+        if not self._round_out:
+            others = [pos[m][:2] for m in self._order if m != own and m in pos]
+            hw2 = 2 * self.hw
+            free = not any(segment_hits_box(p, goal[:2], q - hw2, q + hw2) for q in others)
+            if free:
+                self._round_out = True
+        if self._round_out or t_s - t0 > 2.0 * self.cfg.turn_timeout_s:
+            self._end_episode(t_s)
+            return _NORMAL
+        c = c0 + self.rv[:2] * (t_s - t0)
+        d = p - c
+        ang = float(np.arctan2(d[1], d[0])) - _ROUND_STEP_RAD  # NED: minus = counter-clockwise
+        wp = np.array(goal, dtype=float)
+        wp[:2] = c + r * np.array([np.cos(ang), np.sin(ang)])
+        return RecoveryDirective(Directive.MOVE, self.episodes, self._order, waypoint_m=wp)
+
     def _end_episode(self, t_s: float) -> None:
+        self._round = None
         self._order = ()
         self._hold_pos = None
         self._cooldown_until = t_s + self.cfg.cooldown_s
@@ -540,7 +705,7 @@ class DeadlockRecovery:
             later = self._order[self._turn + 1 :]
             holding = [pos[v] for v in later if v in pos]
             err = self.way_length(
-                pos[mover], self.goal(mover, t_s), holding, self._others(mover, later, pos)
+                pos[mover], self.aim(mover, t_s), holding, self._others(mover, later, pos)
             )
             self._turn_hist.append((t_s, err))
             done = (
@@ -565,14 +730,20 @@ class DeadlockRecovery:
             here = self.r0 + self.rv * t_s + self._hold_pos
             if np.any(self.rv != 0.0):
                 # the formation moves: hold the place in it (P_i(t) aimed there, with every
-                # constraint), not in the ground frame, which would leave the holder behind
+                # constraint), not in the ground frame, which would leave the holder behind;
+                # round an obstacle that the place moves through (measured: a holder waited
+                # 16 s behind one, and fell 20 m behind the formation)
+                aim = self._exit_ahead(here)
+                if aim is not here or self._obstacle_in_way(pos[self.own_id], aim):
+                    wp = self.waypoint(pos[self.own_id], aim, [], [])
+                    here = aim if wp is None else wp
                 return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
             return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
         holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
         wp = self.waypoint(
             pos[mover],
-            self.goal(mover, t_s),
+            self.aim(mover, t_s),
             [pos[v] for v in holding],
             self._others(mover, holding, pos),
         )
