@@ -303,9 +303,7 @@ class StepCore:
             return np.full(2 * n, np.nan), abs(dt)
         p = np.array(st.pos_ned_m[:n], dtype=float)
         v = np.array(st.vel_ned_m_s[:n], dtype=float)
-        p, v = integrate_plans(
-            p, v, t, t_ref_s, self._plan, self._plan_before, self.belief_delay_s
-        )
+        p, v = integrate_plans(p, v, t, t_ref_s, self._plan, self._plan_before, self.belief_delay_s)
         return np.concatenate([p, v]), abs(dt)
 
     def step(self, k: int, t_ref_s: float) -> tuple[StepResult, np.ndarray, float]:
