@@ -30,7 +30,14 @@ from companion.plant import Plant, PlantParams
 from companion.robust import InnerLoop, axis_model
 from companion.setpoints import drag_feedforward
 
-__all__ = ["BeliefFit", "identify_belief", "identify_preset", "flight_record"]
+__all__ = [
+    "BeliefFit",
+    "belief_residuals",
+    "fit_segments",
+    "flight_record",
+    "identify_belief",
+    "identify_preset",
+]
 
 
 @dataclass(frozen=True)
@@ -156,25 +163,50 @@ def identify_belief(
             drag_ff_quad_per_m=drag_ff_quad_per_m,
         )
 
-        def cost(theta, cmd=cmd, P=P, V=V):
-            r = _residuals(theta, period_s, cmd, P, V)[warm:]
-            return float(np.mean(r**2))
-
-        best = None
-        for x0 in x0s:
-            r = minimize(
-                cost,
-                np.array(x0, dtype=float),
-                method="Nelder-Mead",
-                options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600},
-            )
-            if best is None or r.fun < best.fun:
-                best = r
-        theta = np.maximum(best.x, 0.0)
+        theta = fit_segments([(cmd, P, V)], period_s, x0s, warm)
         plan_inner = InnerLoop(*[float(t) for t in theta])
     r = _residuals(theta, period_s, cmd, P, V)[warm:]
     inner = InnerLoop(*[round(float(t), 4) for t in theta])
     return BeliefFit(inner, float(np.max(np.abs(r))), float(np.sqrt(np.mean(r**2))), len(r))
+
+
+def fit_segments(
+    segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    period_s: float,
+    x0s: list[tuple[float, float, float]] | None = None,
+    warm: int = 0,
+) -> np.ndarray:
+    """Least-squares belief ``(delay_s, tau_s, drag_per_s)`` over several flight segments.
+
+    Each segment is ``(cmd (T,), P (T + 1,), V (T + 1,))`` of one axis (commands held over the
+    period and the measured position and velocity at the period boundaries); the first
+    ``warm`` periods of each are left out of the cost. Nelder-Mead from each start in ``x0s``
+    (default: no inner loop, a 0.1 s lag, a 0.1 s delay); the best is returned, >= 0."""
+    starts = x0s or [(0.0, 0.0, 0.0), (0.0, 0.1, 0.0), (0.1, 0.02, 0.0)]
+
+    def cost(theta):
+        r = np.concatenate([_residuals(theta, period_s, c, P, V)[warm:] for c, P, V in segments])
+        return float(np.mean(r**2))
+
+    best = None
+    for x0 in starts:
+        r = minimize(
+            cost,
+            np.array(x0, dtype=float),
+            method="Nelder-Mead",
+            options={"xatol": 1e-4, "fatol": 1e-10, "maxiter": 600},
+        )
+        if best is None or r.fun < best.fun:
+            best = r
+    return np.maximum(best.x, 0.0)
+
+
+def belief_residuals(
+    inner: InnerLoop, period_s: float, cmd: np.ndarray, P: np.ndarray, V: np.ndarray
+) -> np.ndarray:
+    """Per-period acceleration residual (T,) of belief ``inner`` on one segment (see
+    :func:`fit_segments`): what the model error of :mod:`companion.robust` must cover."""
+    return _residuals(np.array([inner.delay_s, inner.tau_s, inner.drag_per_s]), period_s, cmd, P, V)
 
 
 def identify_preset(
