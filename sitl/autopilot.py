@@ -29,126 +29,39 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from mavlink_bridge.geo import GeoOrigin  # noqa: E402
 
-from .vehicle import GRAVITY_M_S2, Fleet  # noqa: E402
+from .stack_tables import (  # noqa: E402
+    APM_ARMABLE,
+    APM_MODES,
+    APM_STREAM_GROUPS,
+    ARDUPILOT,
+    AUTOPILOT_VERSION,
+    DEFAULT_RATES_HZ,
+    FLAVOURS,
+    FORCE_SET,
+    HOME_POSITION,
+    IGN_ACC,
+    IGN_POS,
+    IGN_VEL,
+    MAX_ABS_ACC_M_S2,
+    MAX_ABS_POS_M,
+    MAX_ABS_VEL_M_S,
+    OFFBOARD_STREAM_MAX_AGE_S,
+    PARAMS,
+    PX4,
+    PX4_MODES,
+    R_ACCEPTED,
+    R_DENIED,
+    R_FAILED,
+    R_TEMP_REJECTED,
+    R_UNSUPPORTED,
+    px4_mode,
+)
+from .telemetry import Telemetry  # noqa: E402
+from .vehicle import Fleet  # noqa: E402
 
 __all__ = ["Autopilot", "Counters", "PX4", "ARDUPILOT", "FLAVOURS", "px4_mode", "APM_MODES"]
 
 log = logging.getLogger(__name__)
-
-PX4 = "px4"
-ARDUPILOT = "ardupilot"
-FLAVOURS = (PX4, ARDUPILOT)
-
-
-def px4_mode(main: int, sub: int = 0) -> int:
-    """PX4 custom_mode = main << 16 | sub << 24 (MAVLINK_NOTES section 0)."""
-    return (main << 16) | (sub << 24)
-
-
-PX4_MODES = {
-    "manual": px4_mode(1),
-    "altctl": px4_mode(2),
-    "posctl": px4_mode(3),
-    "ready": px4_mode(4, 1),
-    "takeoff": px4_mode(4, 2),
-    "hold": px4_mode(4, 3),  # AUTO.LOITER, MAVSDK "Hold"
-    "land": px4_mode(4, 6),
-    "offboard": px4_mode(6),
-    "stabilized": px4_mode(7),
-}
-APM_MODES = {"stabilize": 0, "althold": 2, "guided": 4, "loiter": 5, "land": 9, "brake": 17}
-_APM_ARMABLE = {"stabilize", "althold", "guided", "loiter"}
-
-# MAVLink constants used below
-R_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-R_TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-R_DENIED = mavlink.MAV_RESULT_DENIED
-R_UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
-R_FAILED = mavlink.MAV_RESULT_FAILED
-
-SENSORS_ALL = 0x3FFFFFFF  # every sensor bit incl. MAV_SYS_STATUS_PREARM_CHECK 0x10000000
-CAPABILITIES = (
-    mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-)
-
-# message ids of the streams
-HEARTBEAT, SYS_STATUS, ATTITUDE = 0, 1, 30
-LOCAL_POSITION_NED, GLOBAL_POSITION_INT = 32, 33
-GPS_GLOBAL_ORIGIN, POSITION_TARGET_LOCAL_NED = 49, 85
-AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 148, 242, 245
-
-# default stream rates [Hz] (PX4: onboard link, MAVLINK_NOTES section 1; ArduPilot: SRn-like)
-DEFAULT_RATES_HZ = {
-    PX4: {
-        HEARTBEAT: 1.0,
-        ATTITUDE: 100.0,
-        GLOBAL_POSITION_INT: 50.0,
-        LOCAL_POSITION_NED: 30.0,
-        EXTENDED_SYS_STATE: 5.0,
-        SYS_STATUS: 5.0,
-        POSITION_TARGET_LOCAL_NED: 10.0,
-        HOME_POSITION: 0.5,
-    },
-    ARDUPILOT: {
-        HEARTBEAT: 1.0,
-        ATTITUDE: 10.0,
-        GLOBAL_POSITION_INT: 10.0,
-        LOCAL_POSITION_NED: 10.0,
-        EXTENDED_SYS_STATE: 2.0,
-        SYS_STATUS: 2.0,
-        POSITION_TARGET_LOCAL_NED: 4.0,
-    },
-}
-# ArduPilot REQUEST_DATA_STREAM groups (GCS_MAVLink_Copter.cpp STREAM_*_msgs, the ones we have)
-APM_STREAM_GROUPS = {
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (
-        SYS_STATUS,
-        EXTENDED_SYS_STATE,
-        POSITION_TARGET_LOCAL_NED,
-    ),
-    mavlink.MAV_DATA_STREAM_POSITION: (GLOBAL_POSITION_INT, LOCAL_POSITION_NED),
-    mavlink.MAV_DATA_STREAM_EXTRA1: (ATTITUDE,),
-}
-
-# parameters: name -> (value, is_int); live values are read by the autopilot
-_PARAMS = {
-    PX4: {
-        "COM_OF_LOSS_T": (1.0, False),
-        "COM_OBL_RC_ACT": (0, True),
-        "COM_RC_LOSS_T": (0.5, False),
-        "MPC_LAND_SPEED": (0.7, False),
-        "COM_DISARM_PRFLT": (10.0, False),
-        "COM_DISARM_LAND": (2.0, False),
-        "MIS_TAKEOFF_ALT": (2.5, False),
-        "MPC_TKO_SPEED": (1.5, False),
-        "MAV_SYS_ID": (1, True),
-        "MAV_FWDEXTSP": (1, True),
-        "NAV_DLL_ACT": (0, True),
-    },
-    ARDUPILOT: {
-        "GUID_TIMEOUT": (3.0, False),
-        "DISARM_DELAY": (10, True),
-        "SYSID_THISMAV": (1, True),
-        "ANGLE_MAX": (3000, True),
-        "FRAME_CLASS": (1, True),
-        "PILOT_TKOFF_ALT": (0.0, False),
-    },
-}
-
-# setpoint validity ranges
-MAX_ABS_POS_M = 1.0e5
-MAX_ABS_VEL_M_S = 100.0
-MAX_ABS_ACC_M_S2 = 50.0
-OFFBOARD_STREAM_MAX_AGE_S = 0.5  # "a setpoint stream at >= 2 Hz" (PX4 offboard proof of life)
-
-_IGN_POS = 0x7
-_IGN_VEL = 0x38
-_IGN_ACC = 0x1C0
-_FORCE_SET = 0x200
 
 
 @dataclass
@@ -175,7 +88,7 @@ def _param_id(name: str) -> bytes:
     return name.encode()[:16]
 
 
-class Autopilot:
+class Autopilot(Telemetry):
     """One emulated autopilot for vehicle ``index`` of ``fleet``.
 
     Parameters
@@ -211,7 +124,7 @@ class Autopilot:
         self.rx = mavlink.MAVLink(None)
         self.rx.robust_parsing = True
         self.counters = Counters()
-        self.params: dict[str, list] = {k: [v, isint] for k, (v, isint) in _PARAMS[flavour].items()}
+        self.params: dict[str, list] = {k: [v, isint] for k, (v, isint) in PARAMS[flavour].items()}
         self.params["MAV_SYS_ID" if self.px4 else "SYSID_THISMAV"][0] = self.sysid
         self._param_names = list(self.params)
         self.armed = False
@@ -428,7 +341,7 @@ class Autopilot:
                 return R_ACCEPTED
             if fleet.frozen[i] and not force:
                 return R_FAILED if not self.px4 else R_DENIED
-            if not self.px4 and self.mode not in _APM_ARMABLE and not force:
+            if not self.px4 and self.mode not in APM_ARMABLE and not force:
                 self._statustext("Arm: Mode not armable", mavlink.MAV_SEVERITY_CRITICAL)
                 return R_FAILED
             if self.px4 and self.mode == "offboard" and not self._stream_ok() and not force:
@@ -661,7 +574,7 @@ class Autopilot:
             if frame not in (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_NED):
                 self._reject(f"coordinate frame {frame} unsupported")
                 return
-            if mask & _FORCE_SET and (mask & _IGN_ACC) != _IGN_ACC:
+            if mask & FORCE_SET and (mask & IGN_ACC) != IGN_ACC:
                 self._reject("force setpoint not supported")
                 return
             for k in range(3):  # an ignore bit set -> that component NaN
@@ -692,10 +605,10 @@ class Autopilot:
             self._reject(f"coordinate frame {frame} unsupported")
             self._do_brake_hold()
             return
-        use_p = not (mask & _IGN_POS)
-        use_v = not (mask & _IGN_VEL)
-        use_a = not (mask & _IGN_ACC)
-        if use_a and mask & _FORCE_SET:
+        use_p = not (mask & IGN_POS)
+        use_v = not (mask & IGN_VEL)
+        use_a = not (mask & IGN_ACC)
+        if use_a and mask & FORCE_SET:
             self._reject("force setpoint not supported")
             self._do_brake_hold()
             return
@@ -837,157 +750,3 @@ class Autopilot:
                 np.zeros(3),
                 np.zeros(3),
             )
-
-    # ------------------------------------------------------------------ telemetry
-    def send_due(self, now: float) -> None:
-        """Send every stream whose time has come."""
-        self.now = now
-        for msgid, hz in self.rates_hz.items():
-            if hz <= 0:
-                continue
-            due = self.next_due.get(msgid, 0.0)
-            if now + 1e-9 >= due:
-                period = 1.0 / hz
-                due += period
-                if due < now:
-                    due = now + period
-                self.next_due[msgid] = due
-                self._send_message(msgid)
-
-    def _can_build(self, msgid: int) -> bool:
-        return msgid in _BUILDERS
-
-    def _send_message(self, msgid: int) -> None:
-        msg = _BUILDERS[msgid](self)
-        if msg is not None:
-            self._send(msg)
-
-    def _time_ms(self) -> int:
-        return int(round(self.now * 1000)) & 0xFFFFFFFF
-
-    def _heartbeat(self):
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.px4:
-            base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self.mode in ("offboard", "hold", "takeoff", "land", "posctl"):
-                base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-            if self.mode in ("hold", "takeoff", "land"):
-                base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
-        else:
-            base |= (
-                mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
-            )
-            if self.mode == "guided":
-                base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if self.armed:
-            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.failsafe:
-            status = mavlink.MAV_STATE_CRITICAL
-        elif self.armed:
-            status = mavlink.MAV_STATE_ACTIVE
-        else:
-            status = mavlink.MAV_STATE_STANDBY
-        ap = mavlink.MAV_AUTOPILOT_PX4 if self.px4 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-        return self.tx.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, ap, base, self.custom_mode, status, 3
-        )
-
-    def _sys_status(self):
-        return self.tx.sys_status_encode(
-            SENSORS_ALL, SENSORS_ALL, SENSORS_ALL, 200, 16000, -1, 100, 0, 0, 0, 0, 0, 0
-        )
-
-    def _attitude(self):
-        a = self.fleet.a[self.i]
-        pitch = -math.atan2(a[0], GRAVITY_M_S2)
-        roll = math.atan2(a[1], GRAVITY_M_S2)
-        return self.tx.attitude_encode(self._time_ms(), roll, pitch, 0.0, 0.0, 0.0, 0.0)
-
-    def _local_position(self):
-        p, v = self.fleet.measured(self.i)
-        return self.tx.local_position_ned_encode(
-            self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2]
-        )
-
-    def _global_position(self):
-        p, v = self.fleet.measured(self.i)
-        lat, lon, alt = self.origin.to_geodetic(p)
-        vc = np.clip(np.round(v * 100.0), -32767, 32767).astype(int)
-        return self.tx.global_position_int_encode(
-            self._time_ms(),
-            int(round(lat * 1e7)),
-            int(round(lon * 1e7)),
-            int(round(alt * 1000.0)),
-            int(round(-p[2] * 1000.0)),
-            int(vc[0]),
-            int(vc[1]),
-            int(vc[2]),
-            0,
-        )
-
-    def _extended_sys_state(self):
-        if self.fleet.landed[self.i]:
-            state = mavlink.MAV_LANDED_STATE_ON_GROUND
-        elif self.control == "takeoff":
-            state = mavlink.MAV_LANDED_STATE_TAKEOFF
-        elif self.control == "land":
-            state = mavlink.MAV_LANDED_STATE_LANDING
-        else:
-            state = mavlink.MAV_LANDED_STATE_IN_AIR
-        return self.tx.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_MC, state)
-
-    def _home_position(self):
-        o = self.origin
-        return self.tx.home_position_encode(
-            int(round(o.lat_deg * 1e7)),
-            int(round(o.lon_deg * 1e7)),
-            int(round(o.alt_m * 1000)),
-            0.0,
-            0.0,
-            0.0,
-            [1.0, 0.0, 0.0, 0.0],
-            0.0,
-            0.0,
-            0.0,
-            int(self.now * 1e6),
-        )
-
-    def _gps_global_origin(self):
-        o = self.origin
-        return self.tx.gps_global_origin_encode(
-            int(round(o.lat_deg * 1e7)),
-            int(round(o.lon_deg * 1e7)),
-            int(round(o.alt_m * 1000)),
-            int(self.now * 1e6),
-        )
-
-    def _autopilot_version(self):
-        if self.px4:
-            sw = (1 << 24) | (15 << 16) | (4 << 8) | 255
-        else:
-            sw = (4 << 24) | (5 << 16) | (6 << 8) | 255
-        return self.tx.autopilot_version_encode(
-            CAPABILITIES, sw, sw, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1000 + self.sysid
-        )
-
-    def _position_target(self):
-        t = self.active_target
-        if t is None:
-            return None
-        frame, mask, pos, vel, acc = t
-        f = [float(x) if math.isfinite(x) else 0.0 for x in (*pos, *vel, *acc)]
-        return self.tx.position_target_local_ned_encode(self._time_ms(), frame, mask, *f, 0.0, 0.0)
-
-
-_BUILDERS: dict[int, Callable[[Autopilot], object]] = {
-    HEARTBEAT: Autopilot._heartbeat,
-    SYS_STATUS: Autopilot._sys_status,
-    ATTITUDE: Autopilot._attitude,
-    LOCAL_POSITION_NED: Autopilot._local_position,
-    GLOBAL_POSITION_INT: Autopilot._global_position,
-    EXTENDED_SYS_STATE: Autopilot._extended_sys_state,
-    HOME_POSITION: Autopilot._home_position,
-    GPS_GLOBAL_ORIGIN: Autopilot._gps_global_origin,
-    AUTOPILOT_VERSION: Autopilot._autopilot_version,
-    POSITION_TARGET_LOCAL_NED: Autopilot._position_target,
-}
