@@ -21,6 +21,7 @@ from companion.local_problem_bounds import (
     speed_boxes,
     xi_box,
 )
+from companion.local_problem_terminal import terminal_design
 from companion.local_problem_types import LocalInput, LocalProblemParams, LocalResult
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
 
 _INF = highspy.kHighsInf
 _FEAS_TOL = 1e-7  # HiGHS's default primal_feasibility_tolerance
+_PRUNE_TOL = 1e-6  # [m] a side is impossible only this far beyond its reach
 
 
 def right_of_way_side(
@@ -292,6 +294,45 @@ class Structure:
                         put(row, self.X[v, k + 1, a], sg)
                         put(row, self.BO[v, o, k, s], -1.0)
                         put(self.R_obs_sum[v, o, k], self.BO[v, o, k, s], 1.0)
+        # braking terminal set of vehicle i (local_problem_terminal): a stop point r, the rows
+        # of Xi_nom on x_N - (r, 0), and per obstacle side z <= each clearance row
+        # sigma (alpha p_N + beta v_N + (1 - alpha) r)_a and z - M b >= c - M (one big-M row
+        # per binary, like the other sides)
+        self.term = terminal_design(p) if (p.terminal_set and n_obs) else None
+        if self.term is not None:
+            td = self.term
+            ni, nt = td.inv.shape[1], td.tail.shape[1]
+            self.RS = cols((n,))
+            self.ZT = cols((n_obs, ns))
+            self.BT = cols((n_obs, 1, ns), integer=True)
+            self.R_tinv = new_rows((n, ni))
+            for a in range(n):
+                for r in range(ni):
+                    gp, gv = td.inv[a, r]
+                    row = self.R_tinv[a, r]
+                    if gp != 0.0:
+                        put(row, self.X[0, N, a], gp)
+                        put(row, self.RS[a], -gp)
+                    if gv != 0.0:
+                        put(row, self.X[0, N, n + a], gv)
+            self.R_ttail = new_rows((n_obs, ns, nt))
+            self.R_tside = new_rows((n_obs, 1, ns))
+            self.R_tsum = new_rows((n_obs, 1))
+            for o in range(n_obs):
+                for s in range(ns):
+                    a, sg = s // 2, (1.0 if s % 2 == 0 else -1.0)
+                    for t in range(nt):
+                        al, be = td.tail[a, t]
+                        row = self.R_ttail[o, s, t]
+                        put(row, self.X[0, N, a], sg * al)
+                        if be != 0.0:
+                            put(row, self.X[0, N, n + a], sg * be)
+                        if al != 1.0:
+                            put(row, self.RS[a], sg * (1.0 - al))
+                        put(row, self.ZT[o, s], -1.0)
+                    put(self.R_tside[o, 0, s], self.ZT[o, s], 1.0)
+                    put(self.R_tside[o, 0, s], self.BT[o, 0, s], -1.0)  # -M, set per solve
+                    put(self.R_tsum[o, 0], self.BT[o, 0, s], 1.0)
 
         self.ncol, self.nrow = self._ncol, self._nrow
         self.cost = np.array(cost)
@@ -360,12 +401,43 @@ def _templates(
     for cols in (st.EPS, st.BP, st.BO):
         col_lb[cols] = 0.0
         col_ub[cols] = 1.0
+    if st.term is not None:
+        col_lb[st.BT] = 0.0
+        col_ub[st.BT] = 0.0 if relax else 1.0  # relaxed speeds (V-A): no terminal set
+        if not relax:
+            row_ub[st.R_tinv] = 1.0
     row_lb[st.R_dyn] = 0.0
     row_ub[st.R_dyn] = 0.0
     for a in (col_lb, col_ub, row_lb, row_ub):
         a.setflags(write=False)
     cache[relax] = (col_lb, col_ub, row_lb, row_ub)
     return cache[relax]
+
+
+def _terminal_data(st, obs, p, lo_p, hi_p, col_lb, col_ub, place) -> None:
+    """Bounds and big-M of the terminal set's obstacle sides (one disjunction per obstacle,
+    placed at step N): the clearance rows' value is sigma p_N + (its deviation over Xi_nom)."""
+    td, N, ns = st.term, st.N, st.ns
+    sides_a = np.arange(ns) // 2
+    sides_sg = np.where(np.arange(ns) % 2 == 0, 1.0, -1.0)
+    pos = sides_sg > 0
+    col_lb[st.RS] = lo_p - td.ep_max  # implied by Xi_nom (|p_N - r| <= ep_max), valid
+    col_ub[st.RS] = hi_p + td.ep_max
+    sp_lo = np.where(pos, lo_p[sides_a], -hi_p[sides_a])  # (ns,) sigma p_N
+    sp_hi = np.where(pos, hi_p[sides_a], -lo_p[sides_a])
+    dev = td.dev[sides_a]  # (ns, t, 2)
+    d_lo = np.where(pos[:, None], dev[..., 0], -dev[..., 1])
+    d_hi = np.where(pos[:, None], dev[..., 1], -dev[..., 0])
+    Lz = (sp_lo[:, None] + d_lo).min(axis=1)  # z <= min over the rows
+    Uz = (sp_hi[:, None] + d_hi).min(axis=1)
+    m = p.obstacle_margin_m
+    c_obs = np.where(pos, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
+    o = obs.shape[0]
+    shape = (o, 1, ns)
+    cc = c_obs.reshape(shape)
+    L = np.broadcast_to(Lz, shape)
+    U = np.broadcast_to(Uz, shape)
+    place(L, U, cc, cc, st.R_tside, st.BT, st.R_tsum, None, None, step0=N - 1)
 
 
 def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) -> InstanceData:
@@ -460,7 +532,19 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
     kap_c: list[np.ndarray] = []
     kap_v: list[np.ndarray] = []
 
-    def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None, eps_rows=None):
+    def place(
+        L,
+        U,
+        c_req,
+        c_impossible,
+        rows,
+        bcols,
+        sum_rows,
+        pref,
+        eps_cols=None,
+        eps_rows=None,
+        step0=0,
+    ):
         """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
         nonlocal n_free, n_groups
         if not p.reachable_big_m:
@@ -472,7 +556,10 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
             L_use = Lc
         else:
             L_use = L
-        impossible = U < c_impossible
+        # impossible only beyond the solver's tolerance: a plan may end exactly on a braking
+        # curve (the terminal set's clearance rows bind), and the next step's shifted plan
+        # then touches the face in exact arithmetic; rounding must not prune that side
+        impossible = U < c_impossible - _PRUNE_TOL
         guaranteed = L >= c_req
         if not p.prune:
             impossible = np.zeros_like(impossible)
@@ -531,7 +618,8 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 kap_v.append(-kappa[sel])
         grp = n_groups + np.arange(L.shape[0] * L.shape[1]).reshape(L.shape[0], L.shape[1])
         grp_c.append(np.broadcast_to(grp[..., None], L.shape)[free])
-        stp_c.append(np.broadcast_to(np.arange(L.shape[1])[None, :, None], L.shape)[free])
+        stp = step0 + np.arange(L.shape[1])
+        stp_c.append(np.broadcast_to(stp[None, :, None], L.shape)[free])
         n_groups += L.shape[0] * L.shape[1]
         n_free += int(free.sum())
 
@@ -611,6 +699,10 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 None,
                 None,
             )
+    if st.term is not None and not relax:
+        _terminal_data(st, d["obstacles"], p, traj_lo[0, N], traj_hi[0, N], col_lb, col_ub, place)
+        free_t = col_ub[st.BT[:, 0]] > col_lb[st.BT[:, 0]]  # (o, ns)
+        row_lb[st.R_ttail[free_t]] = 0.0
     coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)

@@ -191,8 +191,13 @@ class LocalProblem:
         self._A_col = np.repeat(np.arange(st.ncol), np.diff(A.indptr))
         self._A_row = A.indices
         big_m_pos = np.full(st.ncol, -1, dtype=np.int64)
-        side_rows = np.concatenate([st.R_pair.ravel(), st.R_obs.ravel()])
-        side_cols = np.concatenate([st.BP.ravel(), st.BO.ravel()])
+        side_rows = [st.R_pair.ravel(), st.R_obs.ravel()]
+        side_cols = [st.BP.ravel(), st.BO.ravel()]
+        if st.term is not None:  # the terminal set's obstacle sides
+            side_rows.append(st.R_tside.ravel())
+            side_cols.append(st.BT.ravel())
+        side_rows = np.concatenate(side_rows)
+        side_cols = np.concatenate(side_cols)
         for r, c in zip(side_rows.tolist(), side_cols.tolist(), strict=True):
             lo, hi = A.indptr[c], A.indptr[c + 1]
             big_m_pos[c] = lo + int(np.flatnonzero(A.indices[lo:hi] == r)[0])

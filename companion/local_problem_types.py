@@ -131,6 +131,11 @@ class LocalProblemParams:
     drop_implied_xi_rows: bool = True
     # the slack each free pair side needs (d_safe eps >= sum (c - U_s)+ b_s), a valid row
     eps_strengthening: bool = True
+    # braking terminal set X_f of vehicle i next to obstacles (docs/LIVENESS.md, section 4;
+    # companion/local_problem_terminal.py): a stop point r, x_N - (r, 0) in the nominal
+    # invariant set of the emergency gain and the closed-loop stop clear of every obstacle.
+    # Built only with obstacles, for the double integrator with a box Xi_v (else ignored).
+    terminal_set: bool = False
 
     def __post_init__(self) -> None:
         n = self.model.n_axes
