@@ -3,7 +3,9 @@
 Never imported by the flight path (it imports cvxpy). The same problem as
 :mod:`companion.local_problem`, written independently and rebuilt on every call: no pruning, no
 reachable-set big-M (one generous constant M per family from a crude bound on every position),
-every binary free. It shares only the right-of-way rule and the emergency rollout definition.
+every binary free. It shares only the right-of-way rule, the emergency rollout definition and
+the rows of the braking terminal set (:func:`companion.local_problem_terminal.terminal_design`;
+written here as one constant-M row per clearance row and side, no auxiliary column).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from companion.local_problem import (
     side_index,
     validate_input,
 )
+from companion.local_problem_terminal import terminal_design
 
 __all__ = ["solve_reference"]
 
@@ -114,6 +117,25 @@ def solve_reference(
             pos = X[v][1:, :n]
             cons.append(pos >= obs[o, 1][None, :] + m - M_obs * (1 - b[:, 0::2]))
             cons.append(pos <= obs[o, 0][None, :] - m + M_obs * (1 - b[:, 1::2]))
+
+    td = terminal_design(p) if (p.terminal_set and obs.shape[0]) else None
+    if td is not None and not inp.relax_xi_v:
+        # X_f of vehicle i: stop point r, x_N - (r, 0) in Xi_nom, the closed-loop stop
+        # r + alpha e_p + beta e_v clear of every obstacle (one side per obstacle)
+        r = cp.Variable(n)
+        xN = X[0][N]
+        M_t = M_obs + 4.0 * span  # |alpha|, |beta| <= ~1.1 on the spiral, r within reach
+        for a in range(n):
+            cons.append(td.inv[a, :, 0] * (xN[a] - r[a]) + td.inv[a, :, 1] * xN[n + a] <= 1.0)
+        for o in range(obs.shape[0]):
+            b = cp.Variable(2 * n, boolean=True)
+            cons.append(cp.sum(b) >= 1)
+            m = p.obstacle_margin_m
+            for a in range(n):
+                al, be = td.tail[a, :, 0], td.tail[a, :, 1]
+                stop = al * xN[a] + be * xN[n + a] + (1.0 - al) * r[a]  # (t,)
+                cons.append(stop >= obs[o, 1, a] + m - M_t * (1 - b[2 * a]))
+                cons.append(stop <= obs[o, 0, a] - m + M_t * (1 - b[2 * a + 1]))
 
     ref = d["ref"]
     for v in range(nv):

@@ -84,12 +84,6 @@ def test_shifted_plan_stays_feasible_without_obstacles():
     assert failed == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open: no braking terminal set in P_i(t) yet (docs/LIVENESS.md, section 4; needs "
-    "companion/local_problem.py): 5 of 53 feasible states here lead to an infeasible next "
-    "step (the plan ends at the face still moving towards it)",
-)
 def test_shifted_plan_stays_feasible_next_to_an_obstacle():
     feasible, failed = _next_step_failures(BOX)
     assert feasible > SAMPLES // 2
