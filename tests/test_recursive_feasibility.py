@@ -4,12 +4,14 @@ from the state the plan leads to?
 With the ideal plant the vehicle is at the plan's x_1 one period later, and the shifted plan
 x_1..x_N is feasible for k = 1..N-1 of P_i(t + Ts); only its new last step can fail. Without
 obstacles (and without neighbours) it cannot: u_N = 0 keeps v_N in Xi_v and in the speed box.
-Next to an obstacle it can: the plan may end moving towards the obstacle with no room left to
-brake. The terminal set that closes this gap (a stop point r with ``x_N - (r, 0)`` in Xi and
-the box round r clear of the obstacles) is derived in docs/LIVENESS.md, section 4; it needs
-new columns and rows in companion/local_problem.py. Measured in the flown benchmark:
-bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the obstacle alone, from the state
-its previous plan led to; 11 emergency events).
+Next to an obstacle it could: the plan may end moving towards the obstacle with no room left
+to brake. The braking terminal set X_f (docs/LIVENESS.md, section 4;
+companion/local_problem_terminal.py, ``LocalProblemParams.terminal_set``) closes this gap: a
+stop point r with ``x_N - (r, 0)`` in the nominal invariant set of the emergency gain and the
+closed-loop stop clear of the obstacles. Without it, 5 of the 53 feasible states here lead to
+an infeasible next step (checked with ``terminal_set=False``, see the last test). Measured in
+the flown benchmark before: bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the
+obstacle alone, from the state its previous plan led to; 11 emergency events).
 
 Random states: the paper preset's parameters, one vehicle, a box obstacle, the slot behind
 it (so the plan presses towards the obstacle), flying at the obstacle inside Xi_v, seeded
@@ -20,10 +22,10 @@ fail).
 from dataclasses import replace
 
 import numpy as np
-import pytest
 
 from companion.config import DEFAULT_CONFIG, load_scenario
 from companion.local_problem import LocalInput, LocalProblemCache
+from companion.local_problem_terminal import terminal_design
 from companion.scheme import local_params
 from companion.sets import design_sets
 
@@ -32,10 +34,10 @@ SLOT = np.array([12.0, 0.5])  # beyond the box
 SAMPLES = 60
 
 
-def _setup():
+def _setup(**changes):
     s = load_scenario(DEFAULT_CONFIG)
     d = design_sets(s)
-    p = replace(local_params(s, d), time_limit_s=10.0)  # machine-independent
+    p = replace(local_params(s, d), time_limit_s=10.0, **changes)  # machine-independent
     return p, d, LocalProblemCache(p)
 
 
@@ -56,9 +58,9 @@ def _input(p, x, obstacles):
     )
 
 
-def _next_step_failures(obstacles) -> tuple[int, int]:
+def _next_step_failures(obstacles, **changes) -> tuple[int, int]:
     """(feasible samples, samples whose next P_i(t + Ts) from x_1 is infeasible)."""
-    p, d, cache = _setup()
+    p, d, cache = _setup(**changes)
     rng = np.random.default_rng(11)
     m = p.obstacle_margin_m
     vb = d.xi_v.box_bound_m_s
@@ -88,3 +90,16 @@ def test_shifted_plan_stays_feasible_next_to_an_obstacle():
     feasible, failed = _next_step_failures(BOX)
     assert feasible > SAMPLES // 2
     assert failed == 0
+
+
+def test_without_the_terminal_set_the_shifted_plan_can_fail():
+    """The sampled states are the ones that need X_f: switched off, some next steps fail."""
+    feasible, failed = _next_step_failures(BOX, terminal_set=False)
+    assert feasible > SAMPLES // 2
+    assert failed > 0
+
+
+def test_terminal_set_is_built_in_the_paper_preset():
+    p, _, _ = _setup()
+    assert p.terminal_set
+    assert terminal_design(p) is not None
