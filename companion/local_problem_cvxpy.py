@@ -21,7 +21,7 @@ from companion.local_problem import (
     side_index,
     validate_input,
 )
-from companion.local_problem_terminal import terminal_design
+from companion.local_problem_terminal import TERMINAL_CLEARANCE_M, terminal_design
 
 __all__ = ["solve_reference"]
 
@@ -130,7 +130,7 @@ def solve_reference(
         for o in range(obs.shape[0]):
             b = cp.Variable(2 * n, boolean=True)
             cons.append(cp.sum(b) >= 1)
-            m = p.obstacle_margin_m
+            m = p.obstacle_margin_m + TERMINAL_CLEARANCE_M
             for a in range(n):
                 al, be = td.tail[a, :, 0], td.tail[a, :, 1]
                 stop = al * xN[a] + be * xN[n + a] + (1.0 - al) * r[a]  # (t,)

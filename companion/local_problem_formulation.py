@@ -21,7 +21,7 @@ from companion.local_problem_bounds import (
     speed_boxes,
     xi_box,
 )
-from companion.local_problem_terminal import terminal_design
+from companion.local_problem_terminal import TERMINAL_CLEARANCE_M, terminal_design
 from companion.local_problem_types import LocalInput, LocalProblemParams, LocalResult
 
 __all__ = [
@@ -36,7 +36,6 @@ __all__ = [
 
 _INF = highspy.kHighsInf
 _FEAS_TOL = 1e-7  # HiGHS's default primal_feasibility_tolerance
-_PRUNE_TOL = 1e-6  # [m] a side is impossible only this far beyond its reach
 
 
 def right_of_way_side(
@@ -434,7 +433,10 @@ def _terminal_data(st, obs, p, lo_p, hi_p, col_lb, col_ub, place) -> None:
     c_obs = np.where(pos, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
     o = obs.shape[0]
     shape = (o, 1, ns)
-    cc = c_obs.reshape(shape)
+    # the stop keeps TERMINAL_CLEARANCE_M beyond the margin: a plan ending on its braking
+    # curve puts the next step's shifted plan exactly there, and the reachable-set pruning
+    # (exact comparisons) must not call that side impossible by a rounding error
+    cc = c_obs.reshape(shape) + TERMINAL_CLEARANCE_M
     L = np.broadcast_to(Lz, shape)
     U = np.broadcast_to(Uz, shape)
     place(L, U, cc, cc, st.R_tside, st.BT, st.R_tsum, None, None, step0=N - 1)
@@ -556,10 +558,7 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
             L_use = Lc
         else:
             L_use = L
-        # impossible only beyond the solver's tolerance: a plan may end exactly on a braking
-        # curve (the terminal set's clearance rows bind), and the next step's shifted plan
-        # then touches the face in exact arithmetic; rounding must not prune that side
-        impossible = U < c_impossible - _PRUNE_TOL
+        impossible = U < c_impossible
         guaranteed = L >= c_req
         if not p.prune:
             impossible = np.zeros_like(impossible)

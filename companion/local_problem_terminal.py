@@ -10,7 +10,11 @@ same r: the shifted plan stays feasible. The clearance rows are, per obstacle si
 ``sigma (p(j))_a >= c`` for all j; their coefficient points ``(alpha_j, beta_j)`` (the first
 row of the per-axis ``A_cl^j``) lie on a decaying spiral towards ``(0, 0)`` (j = inf: r
 itself), and a row that is linear in (alpha, beta) holds on the convex hull of the points
-where it holds, so only the hull vertices are kept (the same for the rows of Xi_nom).
+where it holds, so only the hull vertices are kept (the same for the rows of Xi_nom). The
+vertices are spiral points themselves, which keeps the set invariant (the rows at a
+vertex, applied to ``A_cl e``, are the rows of the next spiral point); a coarser enclosing
+polygon would be a smaller set but not an invariant one (measured: it kept the 5 failures).
+Paper preset: 18 Xi_nom rows and 63 clearance rows per axis.
 
 Only for the double integrator with a per-axis (decoupled) K and a box Xi_v: the paper's
 design. Pure: arrays in, arrays out.
@@ -27,9 +31,9 @@ from scipy.spatial import ConvexHull
 from companion.local_problem_bounds import xi_box
 from companion.local_problem_types import LocalProblemParams
 
-__all__ = ["TerminalDesign", "terminal_design"]
+__all__ = ["TERMINAL_CLEARANCE_M", "TerminalDesign", "terminal_design"]
 
-_TAIL_ROWS = 16  # vertices of the polygon round the clearance spiral
+TERMINAL_CLEARANCE_M = 1e-5  # [m] the stop stays this far outside every obstacle margin
 _STEPS = 2000  # powers of A_cl generated (400 s at Ts = 0.2: the spiral is below 1e-12)
 
 
@@ -54,38 +58,6 @@ def _hull_points(P: np.ndarray) -> np.ndarray:
     """The vertices of the convex hull of the 2-D points P (m, 2)."""
     hull = ConvexHull(P)
     return P[np.sort(hull.vertices)]
-
-
-def _enclosing_polygon(P: np.ndarray, k: int) -> np.ndarray:
-    """Vertices (<= k, 2) of a convex polygon that contains the 2-D points P (m, 2).
-
-    From the convex hull, repeatedly drop the edge whose removal (extending its two
-    neighbouring edges to their intersection) adds the least area. A row required at these
-    vertices holds on all of P (a little more than needed)."""
-    V = list(_hull_points(P))  # counter-clockwise
-    while len(V) > k:
-        best = None
-        m = len(V)
-        for i in range(m):
-            a0, a1, b0, b1 = V[i - 1], V[i], V[(i + 1) % m], V[(i + 2) % m]
-            d1, d2 = a1 - a0, b1 - b0
-            det = d1[0] * (-d2[1]) - d1[1] * (-d2[0])
-            if abs(det) < 1e-15:
-                continue
-            t = ((b0 - a0)[0] * (-d2[1]) - (b0 - a0)[1] * (-d2[0])) / det
-            if t <= 1.0:  # the extensions meet behind: not an enclosing replacement
-                continue
-            q = a0 + t * d1
-            area = 0.5 * abs((b0 - a1)[0] * (q - a1)[1] - (b0 - a1)[1] * (q - a1)[0])
-            if best is None or area < best[0]:
-                best = (area, i, q)
-        if best is None:
-            break
-        _, i, q = best
-        j = (i + 1) % m
-        V[i] = q
-        del V[j]
-    return np.array(V)
 
 
 def terminal_design(p: LocalProblemParams) -> TerminalDesign | None:
