@@ -120,22 +120,21 @@ def solve_reference(
 
     td = terminal_design(p) if (p.terminal_set and obs.shape[0]) else None
     if td is not None and not inp.relax_xi_v:
-        # X_f of vehicle i: stop point r, x_N - (r, 0) in Xi_nom, the closed-loop stop
-        # r + alpha e_p + beta e_v clear of every obstacle (one side per obstacle)
-        r = cp.Variable(n)
+        # X_f of vehicle i: for each obstacle a side it can still brake before
         xN = X[0][N]
-        M_t = M_obs + 4.0 * span  # |alpha|, |beta| <= ~1.1 on the spiral, r within reach
-        for a in range(n):
-            cons.append(td.inv[a, :, 0] * (xN[a] - r[a]) + td.inv[a, :, 1] * xN[n + a] <= 1.0)
+        M_t = M_obs + 2.0 * float(np.max(td.slope)) * vbox + float(np.max(-td.icpt))
+        m = p.obstacle_margin_m + TERMINAL_CLEARANCE_M
         for o in range(obs.shape[0]):
             b = cp.Variable(2 * n, boolean=True)
             cons.append(cp.sum(b) >= 1)
-            m = p.obstacle_margin_m + TERMINAL_CLEARANCE_M
             for a in range(n):
-                al, be = td.tail[a, :, 0], td.tail[a, :, 1]
-                stop = al * xN[a] + be * xN[n + a] + (1.0 - al) * r[a]  # (t,)
-                cons.append(stop >= obs[o, 1, a] + m - M_t * (1 - b[2 * a]))
-                cons.append(stop <= obs[o, 0, a] - m + M_t * (1 - b[2 * a + 1]))
+                for sl, ic in zip(td.slope, td.icpt, strict=True):
+                    cons.append(
+                        xN[a] + sl * xN[n + a] >= obs[o, 1, a] + m + ic - M_t * (1 - b[2 * a])
+                    )
+                    cons.append(
+                        -xN[a] - sl * xN[n + a] >= -obs[o, 0, a] + m + ic - M_t * (1 - b[2 * a + 1])
+                    )
 
     ref = d["ref"]
     for v in range(nv):

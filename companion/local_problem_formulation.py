@@ -293,27 +293,15 @@ class Structure:
                         put(row, self.X[v, k + 1, a], sg)
                         put(row, self.BO[v, o, k, s], -1.0)
                         put(self.R_obs_sum[v, o, k], self.BO[v, o, k, s], 1.0)
-        # braking terminal set of vehicle i (local_problem_terminal): a stop point r, the rows
-        # of Xi_nom on x_N - (r, 0), and per obstacle side z <= each clearance row
-        # sigma (alpha p_N + beta v_N + (1 - alpha) r)_a and z - M b >= c - M (one big-M row
-        # per binary, like the other sides)
+        # braking terminal set of vehicle i (local_problem_terminal): per obstacle side a
+        # continuous z <= each braking row sigma (p_N + slope v_N)_a - icpt and the big-M row
+        # z - M b >= c - M (one big-M row per binary, like the other sides)
         self.term = terminal_design(p) if (p.terminal_set and n_obs) else None
         if self.term is not None:
             td = self.term
-            ni, nt = td.inv.shape[1], td.tail.shape[1]
-            self.RS = cols((n,))
+            nt = len(td.slope)
             self.ZT = cols((n_obs, ns))
             self.BT = cols((n_obs, 1, ns), integer=True)
-            self.R_tinv = new_rows((n, ni))
-            for a in range(n):
-                for r in range(ni):
-                    gp, gv = td.inv[a, r]
-                    row = self.R_tinv[a, r]
-                    if gp != 0.0:
-                        put(row, self.X[0, N, a], gp)
-                        put(row, self.RS[a], -gp)
-                    if gv != 0.0:
-                        put(row, self.X[0, N, n + a], gv)
             self.R_ttail = new_rows((n_obs, ns, nt))
             self.R_tside = new_rows((n_obs, 1, ns))
             self.R_tsum = new_rows((n_obs, 1))
@@ -321,13 +309,10 @@ class Structure:
                 for s in range(ns):
                     a, sg = s // 2, (1.0 if s % 2 == 0 else -1.0)
                     for t in range(nt):
-                        al, be = td.tail[a, t]
                         row = self.R_ttail[o, s, t]
-                        put(row, self.X[0, N, a], sg * al)
-                        if be != 0.0:
-                            put(row, self.X[0, N, n + a], sg * be)
-                        if al != 1.0:
-                            put(row, self.RS[a], sg * (1.0 - al))
+                        put(row, self.X[0, N, a], sg)
+                        if td.slope[t] != 0.0:
+                            put(row, self.X[0, N, n + a], sg * td.slope[t])
                         put(row, self.ZT[o, s], -1.0)
                     put(self.R_tside[o, 0, s], self.ZT[o, s], 1.0)
                     put(self.R_tside[o, 0, s], self.BT[o, 0, s], -1.0)  # -M, set per solve
@@ -403,8 +388,6 @@ def _templates(
     if st.term is not None:
         col_lb[st.BT] = 0.0
         col_ub[st.BT] = 0.0 if relax else 1.0  # relaxed speeds (V-A): no terminal set
-        if not relax:
-            row_ub[st.R_tinv] = 1.0
     row_lb[st.R_dyn] = 0.0
     row_ub[st.R_dyn] = 0.0
     for a in (col_lb, col_ub, row_lb, row_ub):
@@ -413,29 +396,25 @@ def _templates(
     return cache[relax]
 
 
-def _terminal_data(st, obs, p, lo_p, hi_p, col_lb, col_ub, place) -> None:
-    """Bounds and big-M of the terminal set's obstacle sides (one disjunction per obstacle,
-    placed at step N): the clearance rows' value is sigma p_N + (its deviation over Xi_nom)."""
+def _terminal_data(st, obs, p, lo_p, hi_p, place) -> None:
+    """Big-M and pruning of the terminal set's obstacle sides (one disjunction per obstacle,
+    placed at step N): each braking row's value is sigma p_N + slope sigma v_N - icpt."""
     td, N, ns = st.term, st.N, st.ns
     sides_a = np.arange(ns) // 2
     sides_sg = np.where(np.arange(ns) % 2 == 0, 1.0, -1.0)
     pos = sides_sg > 0
-    col_lb[st.RS] = lo_p - td.ep_max  # implied by Xi_nom (|p_N - r| <= ep_max), valid
-    col_ub[st.RS] = hi_p + td.ep_max
     sp_lo = np.where(pos, lo_p[sides_a], -hi_p[sides_a])  # (ns,) sigma p_N
     sp_hi = np.where(pos, hi_p[sides_a], -lo_p[sides_a])
-    dev = td.dev[sides_a]  # (ns, t, 2)
-    d_lo = np.where(pos[:, None], dev[..., 0], -dev[..., 1])
-    d_hi = np.where(pos[:, None], dev[..., 1], -dev[..., 0])
-    Lz = (sp_lo[:, None] + d_lo).min(axis=1)  # z <= min over the rows
-    Uz = (sp_hi[:, None] + d_hi).min(axis=1)
+    d_lo = -td.slope * td.v_max - td.icpt  # (t,) slope sigma v - icpt, |v| <= v_max
+    d_hi = td.slope * td.v_max - td.icpt
+    Lz = (sp_lo[:, None] + d_lo[None]).min(axis=1)  # z <= min over the rows
+    Uz = (sp_hi[:, None] + d_hi[None]).min(axis=1)
     m = p.obstacle_margin_m
     c_obs = np.where(pos, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
-    o = obs.shape[0]
-    shape = (o, 1, ns)
-    # the stop keeps TERMINAL_CLEARANCE_M beyond the margin: a plan ending on its braking
-    # curve puts the next step's shifted plan exactly there, and the reachable-set pruning
-    # (exact comparisons) must not call that side impossible by a rounding error
+    shape = (obs.shape[0], 1, ns)
+    # the braking point keeps TERMINAL_CLEARANCE_M beyond the margin: a plan ending on its
+    # braking curve puts the next step's shifted plan exactly there, and the reachable-set
+    # pruning (exact comparisons) must not call that side impossible by a rounding error
     cc = c_obs.reshape(shape) + TERMINAL_CLEARANCE_M
     L = np.broadcast_to(Lz, shape)
     U = np.broadcast_to(Uz, shape)
@@ -699,9 +678,9 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 None,
             )
     if st.term is not None and not relax:
-        _terminal_data(st, d["obstacles"], p, traj_lo[0, N], traj_hi[0, N], col_lb, col_ub, place)
-        free_t = col_ub[st.BT[:, 0]] > col_lb[st.BT[:, 0]]  # (o, ns)
-        row_lb[st.R_ttail[free_t]] = 0.0
+        _terminal_data(st, d["obstacles"], p, traj_lo[0, N], traj_hi[0, N], place)
+        free_t = col_ub[st.BT[:, 0]] > col_lb[st.BT[:, 0]]  # (o, ns): rows of free sides
+        row_lb[st.R_ttail[free_t]] = np.broadcast_to(st.term.icpt, st.R_ttail.shape)[free_t]
     coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)
