@@ -135,7 +135,7 @@ class LocalProblemParams:
     # companion/local_problem_terminal.py): a stop point r, x_N - (r, 0) in the nominal
     # invariant set of the emergency gain and the closed-loop stop clear of every obstacle.
     # Built only with obstacles, for the double integrator with a box Xi_v (else ignored).
-    terminal_set: bool = True
+    terminal_set: bool = False
 
     def __post_init__(self) -> None:
         n = self.model.n_axes

@@ -6,9 +6,9 @@ x_1..x_N is feasible for k = 1..N-1 of P_i(t + Ts); only its new last step can f
 obstacles (and without neighbours) it cannot: u_N = 0 keeps v_N in Xi_v and in the speed box.
 Next to an obstacle it could: the plan may end moving towards the obstacle with no room left
 to brake. The braking terminal set X_f (docs/LIVENESS.md, section 4;
-companion/local_problem_terminal.py, ``LocalProblemParams.terminal_set``) closes this gap: a
-stop point r with ``x_N - (r, 0)`` in the nominal invariant set of the emergency gain and the
-closed-loop stop clear of the obstacles. Without it, 5 of the 53 feasible states here lead to
+companion/local_problem_terminal.py, ``LocalProblemParams.terminal_set``) closes this gap: for
+every obstacle a side the vehicle can still brake before at the nominal acceleration (exact
+chord rows of the discrete braking distance). Without it, 5 of the 53 feasible states here lead to
 an infeasible next step (checked with ``terminal_set=False``, see the last test). Measured in
 the flown benchmark before: bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the
 obstacle alone, from the state its previous plan led to; 11 emergency events).
@@ -22,6 +22,7 @@ fail).
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from companion.config import DEFAULT_CONFIG, load_scenario
 from companion.local_problem import LocalInput, LocalProblemCache
@@ -37,6 +38,8 @@ SAMPLES = 60
 def _setup(**changes):
     s = load_scenario(DEFAULT_CONFIG)
     d = design_sets(s)
+    # the terminal set is an option of P_i(t) (off in flight for now, see LocalProblemParams)
+    changes = {"terminal_set": True, **changes}
     p = replace(local_params(s, d), time_limit_s=10.0, **changes)  # machine-independent
     return p, d, LocalProblemCache(p)
 
@@ -99,7 +102,16 @@ def test_without_the_terminal_set_the_shifted_plan_can_fail():
     assert failed > 0
 
 
-def test_terminal_set_is_built_in_the_paper_preset():
+def test_terminal_set_fits_the_paper_preset():
     p, _, _ = _setup()
-    assert p.terminal_set
-    assert terminal_design(p) is not None
+    td = terminal_design(p)
+    assert td is not None
+    # the chords reach the largest planned speed: 1.493 m/s at a_nom Ts = 0.122 m/s a chord
+    assert len(td.slope) - 1 == 13
+    # D(w) on the grid is the discrete braking distance a Ts^2 i^2 / 2 (i braking steps)
+    a, T = p.a_nominal_m_s2, p.model.period_s
+    for i in range(1, 13):
+        w = i * a * T
+        D = max(0.0, float(np.max(td.slope * w + td.icpt)))
+        steps = sum(k * a * T * T - a * T * T / 2 for k in range(1, i + 1))
+        assert D == pytest.approx(steps, abs=1e-12)
