@@ -428,6 +428,29 @@ def test_cross_check_against_cvxpy_reference():
     assert n_feas >= 15 and n_inf >= 5 and n_em >= 10, (n_feas, n_inf, n_em)
 
 
+def test_cross_check_with_the_braking_terminal_set():
+    """terminal_set on (docs/LIVENESS.md, section 4): same verdict and optimum as the cvxpy
+    reference on the seeded instances, and the set changes some of them (it binds)."""
+    on = dataclasses.replace(PARAMS, terminal_set=True)
+    variants = [on, dataclasses.replace(on, prune=False), dataclasses.replace(on, lp_dive=False)]
+    caches = [LocalProblemCache(p) for p in variants]
+    plain = LocalProblemCache(PARAMS)
+    n_feas = n_changed = 0
+    for i, (inp, _) in enumerate(random_instances(45, seed=11)):
+        cache = caches[i % len(caches)]
+        res = cache.solve(inp)
+        status, obj, _ = solve_reference(cache.params, inp)
+        assert res.status is status, (i, res.status, status)
+        if status is SolveStatus.OPTIMAL:
+            n_feas += 1
+            assert res.objective == pytest.approx(obj, rel=1e-6, abs=1e-6), i
+        ref = plain.solve(inp)
+        n_changed += ref.status is not res.status or (
+            res.feasible and abs(ref.objective - res.objective) > 1e-6 * (1 + abs(obj))
+        )
+    assert n_feas >= 10 and n_changed >= 1, (n_feas, n_changed)
+
+
 def test_three_dimensional_cross_check():
     """n_axes = 3: 6 binaries per pair per step; same optimum as the reference."""
     model = double_integrator(TS, 3)
