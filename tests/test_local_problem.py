@@ -434,7 +434,7 @@ def test_cross_check_with_the_braking_terminal_set():
     on = dataclasses.replace(PARAMS, terminal_set=True)
     variants = [on, dataclasses.replace(on, prune=False), dataclasses.replace(on, lp_dive=False)]
     caches = [LocalProblemCache(p) for p in variants]
-    plain = LocalProblemCache(PARAMS)
+    plain = LocalProblemCache(dataclasses.replace(PARAMS, terminal_set=False))
     n_feas = n_changed = 0
     for i, (inp, _) in enumerate(random_instances(45, seed=11)):
         cache = caches[i % len(caches)]
