@@ -21,6 +21,7 @@ from companion.local_problem_bounds import (
     speed_boxes,
     xi_box,
 )
+from companion.local_problem_terminal import TERMINAL_CLEARANCE_M, terminal_design
 from companion.local_problem_types import LocalInput, LocalProblemParams, LocalResult
 
 __all__ = [
@@ -292,6 +293,30 @@ class Structure:
                         put(row, self.X[v, k + 1, a], sg)
                         put(row, self.BO[v, o, k, s], -1.0)
                         put(self.R_obs_sum[v, o, k], self.BO[v, o, k, s], 1.0)
+        # braking terminal set of vehicle i (local_problem_terminal): per obstacle side a
+        # continuous z <= each braking row sigma (p_N + slope v_N)_a - icpt and the big-M row
+        # z - M b >= c - M (one big-M row per binary, like the other sides)
+        self.term = terminal_design(p) if (p.terminal_set and n_obs) else None
+        if self.term is not None:
+            td = self.term
+            nt = len(td.slope)
+            self.ZT = cols((n_obs, ns))
+            self.BT = cols((n_obs, 1, ns), integer=True)
+            self.R_ttail = new_rows((n_obs, ns, nt))
+            self.R_tside = new_rows((n_obs, 1, ns))
+            self.R_tsum = new_rows((n_obs, 1))
+            for o in range(n_obs):
+                for s in range(ns):
+                    a, sg = s // 2, (1.0 if s % 2 == 0 else -1.0)
+                    for t in range(nt):
+                        row = self.R_ttail[o, s, t]
+                        put(row, self.X[0, N, a], sg)
+                        if td.slope[t] != 0.0:
+                            put(row, self.X[0, N, n + a], sg * td.slope[t])
+                        put(row, self.ZT[o, s], -1.0)
+                    put(self.R_tside[o, 0, s], self.ZT[o, s], 1.0)
+                    put(self.R_tside[o, 0, s], self.BT[o, 0, s], -1.0)  # -M, set per solve
+                    put(self.R_tsum[o, 0], self.BT[o, 0, s], 1.0)
 
         self.ncol, self.nrow = self._ncol, self._nrow
         self.cost = np.array(cost)
@@ -360,12 +385,40 @@ def _templates(
     for cols in (st.EPS, st.BP, st.BO):
         col_lb[cols] = 0.0
         col_ub[cols] = 1.0
+    if st.term is not None:
+        col_lb[st.BT] = 0.0
+        col_ub[st.BT] = 0.0 if relax else 1.0  # relaxed speeds (V-A): no terminal set
     row_lb[st.R_dyn] = 0.0
     row_ub[st.R_dyn] = 0.0
     for a in (col_lb, col_ub, row_lb, row_ub):
         a.setflags(write=False)
     cache[relax] = (col_lb, col_ub, row_lb, row_ub)
     return cache[relax]
+
+
+def _terminal_data(st, obs, p, lo_p, hi_p, place) -> None:
+    """Big-M and pruning of the terminal set's obstacle sides (one disjunction per obstacle,
+    placed at step N): each braking row's value is sigma p_N + slope sigma v_N - icpt."""
+    td, N, ns = st.term, st.N, st.ns
+    sides_a = np.arange(ns) // 2
+    sides_sg = np.where(np.arange(ns) % 2 == 0, 1.0, -1.0)
+    pos = sides_sg > 0
+    sp_lo = np.where(pos, lo_p[sides_a], -hi_p[sides_a])  # (ns,) sigma p_N
+    sp_hi = np.where(pos, hi_p[sides_a], -lo_p[sides_a])
+    d_lo = -td.slope * td.v_max - td.icpt  # (t,) slope sigma v - icpt, |v| <= v_max
+    d_hi = td.slope * td.v_max - td.icpt
+    Lz = (sp_lo[:, None] + d_lo[None]).min(axis=1)  # z <= min over the rows
+    Uz = (sp_hi[:, None] + d_hi[None]).min(axis=1)
+    m = p.obstacle_margin_m
+    c_obs = np.where(pos, obs[:, 1, sides_a] + m, -obs[:, 0, sides_a] + m)  # (o, ns)
+    shape = (obs.shape[0], 1, ns)
+    # the braking point keeps TERMINAL_CLEARANCE_M beyond the margin: a plan ending on its
+    # braking curve puts the next step's shifted plan exactly there, and the reachable-set
+    # pruning (exact comparisons) must not call that side impossible by a rounding error
+    cc = c_obs.reshape(shape) + TERMINAL_CLEARANCE_M
+    L = np.broadcast_to(Lz, shape)
+    U = np.broadcast_to(Uz, shape)
+    place(L, U, cc, cc, st.R_tside, st.BT, st.R_tsum, None, None, step0=N - 1)
 
 
 def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) -> InstanceData:
@@ -460,7 +513,19 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
     kap_c: list[np.ndarray] = []
     kap_v: list[np.ndarray] = []
 
-    def place(L, U, c_req, c_impossible, rows, bcols, sum_rows, pref, eps_cols=None, eps_rows=None):
+    def place(
+        L,
+        U,
+        c_req,
+        c_impossible,
+        rows,
+        bcols,
+        sum_rows,
+        pref,
+        eps_cols=None,
+        eps_rows=None,
+        step0=0,
+    ):
         """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
         nonlocal n_free, n_groups
         if not p.reachable_big_m:
@@ -531,7 +596,8 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 kap_v.append(-kappa[sel])
         grp = n_groups + np.arange(L.shape[0] * L.shape[1]).reshape(L.shape[0], L.shape[1])
         grp_c.append(np.broadcast_to(grp[..., None], L.shape)[free])
-        stp_c.append(np.broadcast_to(np.arange(L.shape[1])[None, :, None], L.shape)[free])
+        stp = step0 + np.arange(L.shape[1])
+        stp_c.append(np.broadcast_to(stp[None, :, None], L.shape)[free])
         n_groups += L.shape[0] * L.shape[1]
         n_free += int(free.sum())
 
@@ -611,6 +677,10 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 None,
                 None,
             )
+    if st.term is not None and not relax:
+        _terminal_data(st, d["obstacles"], p, traj_lo[0, N], traj_hi[0, N], place)
+        free_t = col_ub[st.BT[:, 0]] > col_lb[st.BT[:, 0]]  # (o, ns): rows of free sides
+        row_lb[st.R_ttail[free_t]] = np.broadcast_to(st.term.icpt, st.R_ttail.shape)[free_t]
     coeff_rows = np.concatenate(rows_c) if rows_c else np.zeros(0, dtype=int)
     coeff_cols = np.concatenate(cols_c) if cols_c else np.zeros(0, dtype=int)
     coeff_vals = np.concatenate(vals_c) if vals_c else np.zeros(0)

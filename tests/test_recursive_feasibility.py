@@ -4,12 +4,14 @@ from the state the plan leads to?
 With the ideal plant the vehicle is at the plan's x_1 one period later, and the shifted plan
 x_1..x_N is feasible for k = 1..N-1 of P_i(t + Ts); only its new last step can fail. Without
 obstacles (and without neighbours) it cannot: u_N = 0 keeps v_N in Xi_v and in the speed box.
-Next to an obstacle it can: the plan may end moving towards the obstacle with no room left to
-brake. The terminal set that closes this gap (a stop point r with ``x_N - (r, 0)`` in Xi and
-the box round r clear of the obstacles) is derived in docs/LIVENESS.md, section 4; it needs
-new columns and rows in companion/local_problem.py. Measured in the flown benchmark:
-bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the obstacle alone, from the state
-its previous plan led to; 11 emergency events).
+Next to an obstacle it could: the plan may end moving towards the obstacle with no room left
+to brake. The braking terminal set X_f (docs/LIVENESS.md, section 4;
+companion/local_problem_terminal.py, ``LocalProblemParams.terminal_set``) closes this gap: for
+every obstacle a side the vehicle can still brake before at the nominal acceleration (exact
+chord rows of the discrete braking distance). Without it, 5 of the 53 feasible states here lead to
+an infeasible next step (checked with ``terminal_set=False``, see the last test). Measured in
+the flown benchmark before: bench_liveness 6-vehicle run 13 (P_i(t) infeasible with the
+obstacle alone, from the state its previous plan led to; 11 emergency events).
 
 Random states: the paper preset's parameters, one vehicle, a box obstacle, the slot behind
 it (so the plan presses towards the obstacle), flying at the obstacle inside Xi_v, seeded
@@ -24,6 +26,7 @@ import pytest
 
 from companion.config import DEFAULT_CONFIG, load_scenario
 from companion.local_problem import LocalInput, LocalProblemCache
+from companion.local_problem_terminal import terminal_design
 from companion.scheme import local_params
 from companion.sets import design_sets
 
@@ -32,10 +35,12 @@ SLOT = np.array([12.0, 0.5])  # beyond the box
 SAMPLES = 60
 
 
-def _setup():
+def _setup(**changes):
     s = load_scenario(DEFAULT_CONFIG)
     d = design_sets(s)
-    p = replace(local_params(s, d), time_limit_s=10.0)  # machine-independent
+    # the terminal set is an option of P_i(t) (off in flight for now, see LocalProblemParams)
+    changes = {"terminal_set": True, **changes}
+    p = replace(local_params(s, d), time_limit_s=10.0, **changes)  # machine-independent
     return p, d, LocalProblemCache(p)
 
 
@@ -56,9 +61,9 @@ def _input(p, x, obstacles):
     )
 
 
-def _next_step_failures(obstacles) -> tuple[int, int]:
+def _next_step_failures(obstacles, **changes) -> tuple[int, int]:
     """(feasible samples, samples whose next P_i(t + Ts) from x_1 is infeasible)."""
-    p, d, cache = _setup()
+    p, d, cache = _setup(**changes)
     rng = np.random.default_rng(11)
     m = p.obstacle_margin_m
     vb = d.xi_v.box_bound_m_s
@@ -84,13 +89,29 @@ def test_shifted_plan_stays_feasible_without_obstacles():
     assert failed == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open: no braking terminal set in P_i(t) yet (docs/LIVENESS.md, section 4; needs "
-    "companion/local_problem.py): 5 of 53 feasible states here lead to an infeasible next "
-    "step (the plan ends at the face still moving towards it)",
-)
 def test_shifted_plan_stays_feasible_next_to_an_obstacle():
     feasible, failed = _next_step_failures(BOX)
     assert feasible > SAMPLES // 2
     assert failed == 0
+
+
+def test_without_the_terminal_set_the_shifted_plan_can_fail():
+    """The sampled states are the ones that need X_f: switched off, some next steps fail."""
+    feasible, failed = _next_step_failures(BOX, terminal_set=False)
+    assert feasible > SAMPLES // 2
+    assert failed > 0
+
+
+def test_terminal_set_fits_the_paper_preset():
+    p, _, _ = _setup()
+    td = terminal_design(p)
+    assert td is not None
+    # the chords reach the largest planned speed: 1.493 m/s at a_nom Ts = 0.122 m/s a chord
+    assert len(td.slope) - 1 == 13
+    # D(w) on the grid is the discrete braking distance a Ts^2 i^2 / 2 (i braking steps)
+    a, T = p.a_nominal_m_s2, p.model.period_s
+    for i in range(1, 13):
+        w = i * a * T
+        D = max(0.0, float(np.max(td.slope * w + td.icpt)))
+        steps = sum(k * a * T * T - a * T * T / 2 for k in range(1, i + 1))
+        assert D == pytest.approx(steps, abs=1e-12)
