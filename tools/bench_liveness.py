@@ -82,16 +82,35 @@ def scenario(n_vehicles: int, k: int, seed: int | None = None):
     return replace(s, name=f"liveness{n_vehicles}_{k}")
 
 
-def lower_bound_s(s) -> float:
-    """Largest straight-line time of any vehicle to its (moving) slot at the nominal limits."""
+def _starts_and_slots(s):
+    """(n_axes, reference velocity, [(vehicle, start p0, slot at t = 0)]) of scenario ``s``."""
     n = s.model.dimensions
-    v_max, a_max = s.limits.v_nominal_m_s, s.limits.a_nominal_m_s2
     r0 = s.formation.reference_start_m[:n]
     rv = s.formation.reference_velocity_m_s[:n]
+    rows = [
+        (v, v.position_m[:n], r0 + s.formation.slots_m[k][:n]) for k, v in enumerate(s.vehicles)
+    ]
+    return n, rv, rows
+
+
+def _earliest(covered) -> float:
+    """Earliest t in [0, 1e4] s with ``covered(t)`` (monotone), by bisection."""
+    lo, hi = 0.0, 1e4
+    for _ in range(60):
+        t = 0.5 * (lo + hi)
+        if covered(t):
+            hi = t
+        else:
+            lo = t
+    return hi
+
+
+def lower_bound_s(s) -> float:
+    """Largest straight-line time of any vehicle to its (moving) slot at the nominal limits."""
+    n, rv, rows = _starts_and_slots(s)
+    v_max, a_max = s.limits.v_nominal_m_s, s.limits.a_nominal_m_s2
     worst = 0.0
-    for k, v in enumerate(s.vehicles):
-        p0 = v.position_m[:n]
-        slot = r0 + s.formation.slots_m[k][:n]
+    for v, p0, slot in rows:
 
         def reach(t):
             # farthest a vehicle gets in t from rest at the nominal limits (2), (3)
@@ -100,13 +119,12 @@ def lower_bound_s(s) -> float:
 
         # the initial speed is credited in full on top (more reach: still a lower bound)
         v0 = float(np.linalg.norm(v.velocity_m_s[:n]))
-        lo, hi = 0.0, 1e4
-        for _ in range(60):  # bisection: earliest t with reach(t) + v0 t >= |slot(t) - p0|
-            t = 0.5 * (lo + hi)
-            if reach(t) + v0 * t >= float(np.linalg.norm(slot + rv * t - p0)):
-                hi = t
-            else:
-                lo = t
+        # earliest t with reach(t) + v0 t >= |slot(t) - p0|
+        hi = _earliest(
+            lambda t, p0=p0, slot=slot, reach=reach, v0=v0: (
+                reach(t) + v0 * t >= float(np.linalg.norm(slot + rv * t - p0))
+            )
+        )
         worst = max(worst, hi)
     return worst
 
@@ -142,16 +160,12 @@ def lower_bound_axis_s(s, design=None) -> float:
     planner with this Xi_v can approach: a vehicle whose slot is ahead of it in the direction
     of flight closes in at ``v_axis - |v_r|`` only (0.5 m/s in 12-vehicle run 3), where
     :func:`lower_bound_s` credits the initial speed on top of the full nominal speed."""
-    n = s.model.dimensions
+    n, rv, rows = _starts_and_slots(s)
     a_max = s.limits.a_nominal_m_s2
     vlim = axis_speed_limits_m_s(s, design)
     tol = s.sim.formation_tolerance_m
-    r0 = s.formation.reference_start_m[:n]
-    rv = s.formation.reference_velocity_m_s[:n]
     worst = 0.0
-    for k, v in enumerate(s.vehicles):
-        p0 = v.position_m[:n]
-        slot = r0 + s.formation.slots_m[k][:n]
+    for v, p0, slot in rows:
         for a in range(n):
             # start at the initial speed (towards the slot, credited whichever its sign), speed
             # up at a_max to the cap: no plan is faster than that cap, whatever it starts at
@@ -164,14 +178,12 @@ def lower_bound_axis_s(s, design=None) -> float:
                     return v0 * t + 0.5 * a_max * t * t
                 return v0 * ta + 0.5 * a_max * ta * ta + vm * (t - ta)
 
-            lo, hi = 0.0, 1e4
-            for _ in range(60):
-                t = 0.5 * (lo + hi)
-                # "in formation" is an error within the tolerance: that much less to go
-                if reach(t) >= abs(float(slot[a] + rv[a] * t - p0[a])) - tol:
-                    hi = t
-                else:
-                    lo = t
+            # "in formation" is an error within the tolerance: that much less to go
+            hi = _earliest(
+                lambda t, a=a, p0=p0, slot=slot, reach=reach: (
+                    reach(t) >= abs(float(slot[a] + rv[a] * t - p0[a])) - tol
+                )
+            )
             worst = max(worst, hi)
     return worst
 
