@@ -36,5 +36,14 @@ def test_an_autopilot_reboot_starts_a_new_clock():
     assert np.max(np.abs(got - np.concatenate([t1, t2]))) < 0.003
 
 
+def test_an_autopilot_clock_that_runs_slow_or_fast_is_followed():
+    rng = np.random.default_rng(3)
+    for rate in (0.97, 1.03):  # the autopilot's clock 3 % slow / fast
+        read, boot, taken = _bursty_reads(5.0, 1000.0, 4000, rng)
+        boot = 5.0 + (boot - 5.0) * rate
+        got = sample_times(read, boot)
+        assert np.max(np.abs(got - taken)) < 0.003, rate
+
+
 def test_no_samples():
     assert sample_times(np.zeros(0), np.zeros(0)).size == 0

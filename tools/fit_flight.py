@@ -6,41 +6,40 @@
 team flight really did, so that a stack's belief (``[model]`` delay_s, tau_s, drag_per_s,
 model_error) can come from the real vehicle (docs/ROBUST.md). Per ``vehicle_<id>.tlog``:
 
-* **commands**: each ``fstep`` record (DEBUG_FLOAT_ARRAY, :mod:`companion.step`) holds the
-  step's command u (n planned axes). The companion writes it right after the setpoint went out,
-  so its tlog stamp is when u took effect on the companion's side.
-* **measured state**: LOCAL_POSITION_NED. A message's tlog stamp is when the loop *read* it,
-  up to a read batch after it arrived, so the samples are timed by the autopilot's
-  ``time_boot_ms`` mapped onto the tlog clock: a line through the lower envelope of
-  ``stamp - boot time`` (the least-delayed reads, per 5-s window), which follows a boot clock
-  that runs slow or fast. p and v are interpolated at each command's stamp.
+* **commands and samples**: read as ``formation launch`` reads a run
+  (:func:`tools.launch.read_vehicle_tlog`): the ``fstep`` records (:mod:`companion.step`), whose
+  ``now_s`` is when the step's command u took effect, and LOCAL_POSITION_NED in the team frame,
+  dated by the autopilot's ``time_boot_ms`` (:func:`tools.launch.sample_times`: a tlog stamp is
+  when the loop *read* a sample, up to a read batch after it arrived). p and v are interpolated
+  at each command's time.
 * **fit**: :func:`companion.identify.fit_segments` over every axis of every vehicle (segments
   split where a record is missing or more than 1.5 periods apart), then the residual's RMS
   (the belief's ``model_error``), its largest value and its lag-1 autocorrelation (the tube
-  takes the model error as white; a large correlation says it is not). With ``--config``, the
-  residual of that scenario's own belief on the same data too.
+  takes the model error as white; a large correlation says it is not), and the residual of
+  the scenario's own belief on the same data.
 
-The fitted delay includes the link's latency from the autopilot to the companion (the samples'
-age when read): it is the delay the companion sees. Pure apart from reading the files.
+The samples are dated by their freshest read, so the fitted delay includes the link's smallest
+latency from the autopilot to the companion: the delay the companion sees. Pure apart from
+reading the files.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from companion.config import Scenario
 from companion.identify import belief_residuals, fit_segments
 from companion.robust import InnerLoop
-from companion.step import STEP_FIELDS, STEP_NAME
-from mavlink_bridge.tlog import read_tlog
+from tools.launch import read_vehicle_tlog
 
-__all__ = ["FlightFit", "boot_to_stamp", "flight_segments", "fit_flight"]
+__all__ = ["FlightFit", "flight_segments", "fit_flight"]
 
 
 @dataclass(frozen=True)
@@ -71,79 +70,52 @@ class FlightFit:
         }
 
 
-def boot_to_stamp(boot_s: np.ndarray, stamp_s: np.ndarray, window_s: float = 5.0):
-    """Map of the autopilot's boot time onto the tlog clock: ``stamp = a + b boot`` through
-    the lower envelope of ``stamp - boot`` (the minimum per ``window_s`` of boot time).
-    Returns a callable boot_s -> stamp_s."""
-    d = stamp_s - boot_s
-    edges = np.arange(boot_s.min(), boot_s.max() + window_s, window_s)
-    xs, ys = [], []
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        sel = (boot_s >= lo) & (boot_s < hi)
-        if sel.any():
-            j = np.flatnonzero(sel)[np.argmin(d[sel])]
-            xs.append(boot_s[j])
-            ys.append(d[j])
-    if len(xs) >= 2:
-        slope, offset = np.polyfit(np.array(xs), np.array(ys), 1)
-    else:
-        slope, offset = 0.0, float(np.min(d))
-    return lambda b: np.asarray(b, dtype=float) * (1.0 + slope) + offset
-
-
 def flight_segments(
-    tlog: str | Path, n_axes: int = 2, period_s: float = 0.2
+    tlog: str | Path, scenario: Scenario, vid: int
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``(cmd, P, V)`` segments of one companion tlog, one per axis and unbroken stretch."""
-    lpn, steps = [], []
-    for rec in read_tlog(tlog, ["LOCAL_POSITION_NED", "DEBUG_FLOAT_ARRAY"]):
-        m = rec.msg
-        if m.get_type() == "LOCAL_POSITION_NED":
-            lpn.append((m.time_boot_ms * 1e-3, rec.timestamp_s, m.x, m.y, m.z, m.vx, m.vy, m.vz))
-        else:
-            name = bytes(m.name).rstrip(b"\0") if not isinstance(m.name, str) else m.name.encode()
-            if name.rstrip(b"\0") == STEP_NAME:
-                # only the command is needed: a record torn in other fields still counts
-                data = np.asarray(m.data, dtype=float)
-                u = data[STEP_FIELDS["u"] : STEP_FIELDS["u"] + n_axes]
-                if u.size == n_axes and np.all(np.isfinite(u)):
-                    steps.append((rec.timestamp_s, *u))
-    if len(lpn) < 10 or len(steps) < 10:
+    """``(cmd, P, V)`` segments of vehicle ``vid``'s companion tlog, one per axis and unbroken
+    stretch of steps. The tlog is read as ``formation launch`` reads it
+    (:func:`tools.launch.read_vehicle_tlog`: samples dated by the autopilot's boot clock);
+    step k's command takes effect at its record's ``now_s``."""
+    n, ts = scenario.model.dimensions, scenario.model.period_s
+    d = read_vehicle_tlog(Path(tlog), scenario, vid)
+    t_meas = d["lpn_t"]
+    steps = [r for r in d["steps"] if np.all(np.isfinite(r.u))]
+    if t_meas.size < 10 or len(steps) < 10:
         return []
-    L = np.array(lpn)
-    t_meas = boot_to_stamp(L[:, 0], L[:, 1])(L[:, 0])
-    order = np.argsort(t_meas)
-    t_meas, L = t_meas[order], L[order]
-    S = np.array(steps)
-    t_cmd = S[:, 0]
+    t_cmd = np.array([r.now_s for r in steps])
+    U = np.array([r.u for r in steps])
     inside = (t_cmd >= t_meas[0]) & (t_cmd <= t_meas[-1])
-    S, t_cmd = S[inside], t_cmd[inside]
-    # unbroken stretches of consecutive steps
-    breaks = np.flatnonzero(np.diff(t_cmd) > 1.5 * period_s) + 1
+    t_cmd, U = t_cmd[inside], U[inside]
+    breaks = np.flatnonzero(np.diff(t_cmd) > 1.5 * ts) + 1
     out = []
-    for idx in np.split(np.arange(len(t_cmd)), breaks):
-        if len(idx) < 12:
+    for idx in np.split(np.arange(t_cmd.size), breaks):
+        if idx.size < 12:
             continue
         tt = t_cmd[idx]
-        for a in range(n_axes):
-            P = np.interp(tt, t_meas, L[:, 2 + a])
-            V = np.interp(tt, t_meas, L[:, 5 + a])
-            out.append((S[idx[:-1], 1 + a], P, V))
+        for a in range(n):
+            P = np.interp(tt, t_meas, d["lpn_pos"][:, a])
+            V = np.interp(tt, t_meas, d["lpn_vel"][:, a])
+            out.append((U[idx[:-1], a], P, V))
     return out
 
 
 def fit_flight(
     run_dirs: list[str | Path],
-    n_axes: int = 2,
-    period_s: float = 0.2,
+    scenario: Scenario,
     config_inner: InnerLoop | None = None,
     warm: int = 5,
 ) -> FlightFit:
-    """Fit the belief to every ``vehicle_*.tlog`` of ``run_dirs`` (module docstring)."""
+    """Fit the belief to every ``vehicle_<id>.tlog`` of ``run_dirs`` (module docstring), read
+    with ``scenario``'s team frame, axes and period."""
+    period_s = scenario.model.period_s
     segs, vehicles = [], 0
     for d in run_dirs:
         for f in sorted(Path(d).glob("vehicle_*.tlog")):
-            s = flight_segments(f, n_axes, period_s)
+            m = re.fullmatch(r"vehicle_(\d+)\.tlog", f.name)
+            if m is None:
+                continue
+            s = flight_segments(f, scenario, int(m.group(1)))
             vehicles += bool(s)
             segs += s
     if not segs:
@@ -178,23 +150,28 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m tools.fit_flight", description=__doc__.split("\n")[0]
     )
     ap.add_argument("run_dirs", nargs="+", help="run directories with vehicle_<id>.tlog")
-    ap.add_argument("--config", help="scenario TOML: its period, axes and belief to compare")
+    ap.add_argument(
+        "--config",
+        help="scenario TOML (its team frame, period, axes and belief to compare); default: the "
+        "first run directory's scenario.toml, else the paper preset",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
-    n, ts, inner = 2, 0.2, None
-    if a.config:
-        from companion.config import ConfigError, load_scenario
+    from companion.config import DEFAULT_CONFIG, ConfigError, load_scenario
 
-        try:
-            s = load_scenario(a.config)
-        except (ConfigError, OSError) as e:
-            print(f"fit_flight: {e}", file=sys.stderr)
-            return 2
-        n, ts = s.model.dimensions, s.model.period_s
-        b = s.belief
-        inner = InnerLoop(b.delay_s, b.tau_s, b.drag_per_s)
+    cfg = a.config
+    if cfg is None:
+        own = Path(a.run_dirs[0]) / "scenario.toml"
+        cfg = own if own.is_file() else DEFAULT_CONFIG
     try:
-        fit = fit_flight(a.run_dirs, n, ts, inner)
+        s = load_scenario(cfg)
+    except (ConfigError, OSError) as e:
+        print(f"fit_flight: {e}", file=sys.stderr)
+        return 2
+    b = s.belief
+    inner = InnerLoop(b.delay_s, b.tau_s, b.drag_per_s)
+    try:
+        fit = fit_flight(a.run_dirs, s, inner)
     except (ValueError, OSError) as e:
         print(f"fit_flight: {e}", file=sys.stderr)
         return 2
@@ -210,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         f"residual RMS {d['model_error_rms_m_s2']} m/s^2 (model_error), max "
         f"{d['residual_max_m_s2']}, lag-1 autocorrelation {d['residual_autocorr_lag1']}"
     )
-    if fit.config_rms_m_s2 is not None and not math.isnan(fit.config_rms_m_s2):
+    if fit.config_rms_m_s2 is not None:
         print(f"the config's belief on the same data: residual RMS {d['config_belief_rms_m_s2']}")
     return 0
 

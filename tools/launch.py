@@ -516,9 +516,11 @@ def sample_times(read_s: np.ndarray, boot_s: np.ndarray, window: int = 101) -> n
     """Team time at which each autopilot sample was taken, from its read time ``read_s`` (M,)
     and its ``time_boot_ms`` ``boot_s`` (M,) [s].
 
-    The offset read - boot is the sample's delay plus a constant; its running minimum over
-    ``window`` samples (2 s at 50 Hz: short enough for clock drift) is the constant, taken by
-    the freshest reads. A reboot (boot time going back) starts a new segment. Returns (M,).
+    The offset read - boot is the sample's delay plus the clocks' offset, which drifts when the
+    autopilot's clock runs slow or fast (PX4 SIH: 1-3 % on a busy host). Per segment: a line
+    through the minimum of each ``window`` samples (2 s at 50 Hz, the freshest reads) follows
+    the rate, and the running minimum of what is left over the same window follows the rest.
+    A reboot (boot time going back) starts a new segment. Returns (M,).
     """
     from scipy.ndimage import minimum_filter1d
 
@@ -528,8 +530,12 @@ def sample_times(read_s: np.ndarray, boot_s: np.ndarray, window: int = 101) -> n
     out = np.empty_like(read_s)
     cuts = np.flatnonzero(np.diff(boot_s) < 0) + 1
     for seg in np.split(np.arange(read_s.size), cuts):
-        off = minimum_filter1d(d[seg], size=min(window, seg.size), mode="nearest")
-        out[seg] = boot_s[seg] + off
+        b, dd = boot_s[seg], d[seg]
+        w = min(window, seg.size)
+        picks = [c[np.argmin(dd[c])] for c in np.array_split(np.arange(seg.size), seg.size // w)]
+        slope = np.polyfit(b[picks], dd[picks], 1)[0] if len(picks) >= 2 else 0.0
+        rest = minimum_filter1d(dd - slope * b, size=w, mode="nearest")
+        out[seg] = b + slope * b + rest
     # never after the read, and in order for the interpolation
     return np.maximum.accumulate(np.minimum(out, read_s))
 
