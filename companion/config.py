@@ -84,7 +84,10 @@ class PlantConfig:
     deviation of the gust acceleration, correlated over ``wind_tau_s`` (0: a new draw every
     period); ``position_noise_m``, ``velocity_noise_m_s`` standard deviations of the
     autopilot's state noise; ``model_error_m_s2`` the preset's identified residual (what a
-    belief model of delay, lag and drag gets wrong, as a bound on the acceleration)."""
+    belief model of delay, lag and drag gets wrong, as a bound on the acceleration);
+    ``nav_velocity_error_m_s`` / ``nav_velocity_error_tau_s`` the std and correlation time of
+    the velocity error of the stack's own state estimate, which its loops regulate (PX4's EKF2
+    on SIH, :mod:`companion.plant`)."""
 
     preset: str = "ideal"
     delay_s: float = 0.0
@@ -97,6 +100,8 @@ class PlantConfig:
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
     model_error_m_s2: float = 0.0
+    nav_velocity_error_m_s: float = 0.0
+    nav_velocity_error_tau_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,10 @@ class BeliefConfig:
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
     model_error_m_s2: float = 0.0
+    # the stack's estimate error (PlantConfig); the tightening takes what it moves the velocity
+    # in one period as a white acceleration on top of model_error (robust_design)
+    nav_velocity_error_m_s: float = 0.0
+    nav_velocity_error_tau_s: float = 0.0
     kappa_sigma: float = 3.0
     # drag law fed forward, c1 v + c2 |v_h| v_h at the velocity target, on every acceleration
     # sent (companion/setpoints.py); the rest of the belief is the stack *with* it
@@ -126,6 +135,7 @@ class BeliefConfig:
         return (
             self.delay_s == self.tau_s == self.drag_per_s == self.wind_gust_m_s2 == 0.0
             and self.position_noise_m == self.velocity_noise_m_s == self.model_error_m_s2 == 0.0
+            and self.nav_velocity_error_m_s == 0.0
         )
 
 
@@ -451,6 +461,8 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         "position_noise_m": _scaled(r.number("position_noise", None, nonneg=True), L),
         "velocity_noise_m_s": _scaled(r.number("velocity_noise", None, nonneg=True), L),
         "model_error_m_s2": _scaled(r.number("model_error", None, nonneg=True), L),
+        "nav_velocity_error_m_s": _scaled(r.number("nav_velocity_error", None, nonneg=True), L),
+        "nav_velocity_error_tau_s": r.number("nav_velocity_error_tau_s", None, nonneg=True),
         "kappa_sigma": r.number("kappa_sigma", 3.0, positive=True, at_most=10.0),
         "drag_ff_per_s": r.number("drag_feedforward", None, nonneg=True, at_most=100.0),
         "drag_ff_quad_per_m": _scaled(
@@ -661,6 +673,8 @@ _PLANT_KEYS = {  # [plant] key -> (PlantConfig field, is a length, upper bound)
     "position_noise": ("position_noise_m", True, 1e3),
     "velocity_noise": ("velocity_noise_m_s", True, 1e3),
     "model_error": ("model_error_m_s2", True, 1e3),
+    "nav_velocity_error": ("nav_velocity_error_m_s", True, 1e3),
+    "nav_velocity_error_tau_s": ("nav_velocity_error_tau_s", False, 1e4),
 }
 
 

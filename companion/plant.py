@@ -42,6 +42,14 @@ unclipped draw). So per axis
 * wind gust: a first-order (Ornstein-Uhlenbeck) acceleration with std ``wind_gust_m_s2`` and
   correlation time ``wind_tau_s`` (0 = white, a new draw at every :meth:`Plant.update_wind`),
   whose *state* is clipped, so ``|w| <= bound_sigma * wind_gust_m_s2`` at all times;
+* navigation error: the stack flies and reports its own state *estimate* (PX4's EKF2 on SIH's
+  noisy IMU and GNSS), which is off the truth by a horizontal velocity error ``e``: an
+  Ornstein-Uhlenbeck process of std ``nav_velocity_error_m_s`` and correlation time
+  ``nav_velocity_error_tau_s`` (:meth:`Plant.nav_error`, each draw clipped). The plant's state
+  *is* the estimate (what LOCAL_POSITION_NED says and the stack's loops regulate), so each
+  change of ``e`` moves the state's velocity: a velocity loop pulls the estimate back (and the
+  truth away), an open-loop acceleration leaves the offset. Over a period ``T`` the velocity
+  moves by ``nav_velocity_error_m_s * sqrt(1 - exp(-2 T / tau))`` (std) on its own;
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -91,6 +99,9 @@ class PlantParams:
         (thrust model error; NED, negative = climbs) [m/s^2].
     position_noise_m, velocity_noise_m_s : std of the measurement noise, per axis.
     wind_gust_m_s2 : std of the gust acceleration, per axis; wind_tau_s its correlation time [s].
+    nav_velocity_error_m_s, nav_velocity_error_tau_s : std [m/s] and correlation time [s] of the
+        horizontal velocity error of the stack's state estimate, which its loops regulate and
+        its LOCAL_POSITION_NED reports (module docstring); 0 = none.
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -115,6 +126,8 @@ class PlantParams:
     velocity_noise_m_s: float = 0.0
     wind_gust_m_s2: float = 0.0
     wind_tau_s: float = 0.0
+    nav_velocity_error_m_s: float = 0.0
+    nav_velocity_error_tau_s: float = 0.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -136,6 +149,8 @@ class PlantParams:
             "velocity_noise_m_s",
             "wind_gust_m_s2",
             "wind_tau_s",
+            "nav_velocity_error_m_s",
+            "nav_velocity_error_tau_s",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -210,6 +225,12 @@ PRESETS: dict[str, PlantParams] = {
         accel_limit_m_s2=9.80665 * math.tan(math.radians(45.0)),
         alt_hold_error_m=(0.2, 0.9),
         climb_bias_m_s2=-0.05,
+        # EKF2 on SIH's noisy IMU and GNSS, against SIH's ground truth (HIL_STATE_QUATERNION)
+        # in team flights: the reported velocity is off by 0.10-0.36 m/s RMS, correlated 0.3-0.7
+        # after 2 s, and over a 0.2 s period it moves 0.02 (north) / 0.05 (east) m/s on its own
+        # (docs/plants.md): 0.15 m/s over 5 s moves 0.042 m/s per 0.2 s
+        nav_velocity_error_m_s=0.15,
+        nav_velocity_error_tau_s=5.0,
     ),
 }
 # the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
@@ -326,6 +347,7 @@ class Plant:
         self.v = np.array(v0, dtype=float).reshape(self.nv, self.n_axes)
         self.a = np.zeros_like(self.p)
         self.wind = np.zeros_like(self.p)
+        self.nav_v_err = np.zeros((self.p.shape[0], min(2, self.p.shape[1])))
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
         self._horiz = min(2, self.n_axes)
@@ -379,6 +401,25 @@ class Plant:
         )
         self.wind = np.clip(w, -c, c)
 
+    def nav_error(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
+        """Advance the estimate's velocity error over ``dt_s`` (exact first order, state clipped
+        at ``bound_sigma`` std) and move the horizontal velocity of ``rows`` (bool (nv,), default
+        all) by its change (module docstring). Rows not given keep their error."""
+        P = self.params
+        std, tau = P.nav_velocity_error_m_s, P.nav_velocity_error_tau_s
+        if std <= 0 or tau <= 0 or dt_s <= 0:
+            return
+        h = min(2, self.v.shape[1])
+        k = math.exp(-dt_s / tau)
+        e = self.nav_v_err
+        new = k * e + math.sqrt(1 - k * k) * std * rng.standard_normal(e.shape)
+        c = P.bound_sigma * std
+        new = np.clip(new, -c, c)
+        if rows is not None:
+            new = np.where(np.asarray(rows, dtype=bool)[:, None], new, e)
+        self.v[:, :h] += new - e
+        self.nav_v_err = new
+
     def measure(
         self, rng: np.random.Generator, rows: np.ndarray | list[int] | int | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -409,7 +450,11 @@ class Plant:
 
     # ------------------------------------------------------------------ dynamics
     def _structure(
-        self, accel: np.ndarray, velocity: np.ndarray | None, reinit: bool | np.ndarray
+        self,
+        accel: np.ndarray,
+        velocity: np.ndarray | None,
+        reinit: bool | np.ndarray,
+        powered: np.ndarray | None = None,
     ) -> np.ndarray:
         P, dt, hz = self.params, self.dt_s, self._horiz
         vel_mode = np.zeros_like(self.p, dtype=bool) if velocity is None else np.isfinite(velocity)
@@ -449,7 +494,11 @@ class Plant:
                 u = self.u + _limit_norm(u - self.u, P.jerk_limit_m_s3 * dt, hz)
             self._vel_mode = vel_mode
         if P.climb_bias_m_s2 != 0 and self.n_axes == 3:
-            u[:, 2] += np.where(vel_mode[:, 2], 0.0, P.climb_bias_m_s2)
+            # the stack's thrust model error: only where there is thrust (a disarmed vehicle on
+            # the ground used to creep up at it, hop, flicker "in air", and PX4's take-off then
+            # answered "already flying" and did nothing)
+            bias = np.where(vel_mode[:, 2], 0.0, P.climb_bias_m_s2)
+            u[:, 2] += bias if powered is None else np.where(powered, bias, 0.0)
         if not math.isinf(P.accel_limit_m_s2):  # lean cap: horizontal norm only
             h = np.linalg.norm(u[:, :hz], axis=1)
             s = np.where(h > P.accel_limit_m_s2, P.accel_limit_m_s2 / np.maximum(h, 1e-12), 1.0)
@@ -461,6 +510,7 @@ class Plant:
         accel: np.ndarray,
         velocity: np.ndarray | None = None,
         reinit: bool | np.ndarray = True,
+        powered: np.ndarray | None = None,
     ) -> None:
         """Advance every vehicle by ``dt_s`` with the setpoint held over the step.
 
@@ -474,12 +524,14 @@ class Plant:
             new guided sub-mode (reference re-initialised). False = the stack's own fallback
             within the same sub-mode (ArduCopter's GUID_TIMEOUT brake: velocity zero, no reinit).
             A bool or one bool per vehicle, shape (nv,).
+        powered : bool (nv,), optional: vehicles with thrust (default all); the stack's own
+            terms (``climb_bias_m_s2``) act on these only.
         """
         accel = np.asarray(accel, dtype=float).reshape(self.nv, self.n_axes)
         if self.params.is_ideal and velocity is None:
             u = accel  # the ideal plant: no structure at all (bit-identical to the old sim)
         else:
-            u = self._structure(accel, velocity, reinit)
+            u = self._structure(accel, velocity, reinit, powered)
         self.u = u
         n = self.n_axes
         # gust first, as the previous sim did (it bypasses the lag); quadratic drag likewise

@@ -24,6 +24,7 @@ unchanged, bit for bit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,15 @@ from companion.robust import (
 from companion.sets import _LP, SetComputationError, SetsDesign, _prune, protection_zone
 
 __all__ = ["RobustDesign", "design_robust", "design_robust_cached", "full_model"]
+
+
+def _nav_per_period(bel, period_s: float) -> float:
+    """RMS acceleration [m/s^2] that the estimate error of the stack adds over one period:
+    the std of an Ornstein-Uhlenbeck velocity's change over ``period_s``, divided by it."""
+    std, tau = bel.nav_velocity_error_m_s, bel.nav_velocity_error_tau_s
+    if std <= 0 or tau <= 0:
+        return 0.0
+    return std * math.sqrt(1.0 - math.exp(-2.0 * period_s / tau)) / period_s
 
 
 @dataclass(frozen=True)
@@ -177,7 +187,9 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         gust_tau_s=bel.wind_tau_s,
         position_std_m=bel.position_noise_m,
         velocity_std_m_s=bel.velocity_noise_m_s,
-        model_error_m_s2=bel.model_error_m_s2,
+        # what the stack's estimate error moves the velocity in one period (companion.plant,
+        # "navigation error"), white per period, independent of the dynamics' model error
+        model_error_m_s2=math.hypot(bel.model_error_m_s2, _nav_per_period(bel, s.model.period_s)),
     )
     kappa = bel.kappa_sigma
     n = s.model.dimensions

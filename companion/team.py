@@ -89,6 +89,8 @@ def plant_params_from_scenario(s: Scenario) -> PlantParams:
         "wind_tau_s",
         "position_noise_m",
         "velocity_noise_m_s",
+        "nav_velocity_error_m_s",
+        "nav_velocity_error_tau_s",
     )
     name = cfg.preset
     if name == "ideal" and cfg.tau_s > 0:
@@ -293,6 +295,7 @@ def run_team(
         # plant: the commanded acceleration, saturated at the physical (emergency) limit and
         # held over the period; the gust is drawn once per period
         truth.update_wind(rng, ts)
+        truth.nav_error(rng, ts)  # the stack's estimate error (no draw when it has none)
         u_apply = np.clip(u_arr[step], -a_lim, a_lim)
         # what the companion sends (companion/setpoints.py): row 0's mid-period velocity target
         # and the drag feed-forward, held over the period as the stack holds a setpoint

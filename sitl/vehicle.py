@@ -269,7 +269,14 @@ class Fleet:
             elif self._gust_age >= P.gust_hold_s - 1e-9:
                 plant.update_wind(self.rng, P.gust_hold_s)
                 self._gust_age = 0.0
-        plant.step(acc, None if np.isnan(vel).all() else vel, reinit=~self.same_submode)
+        if pp.nav_velocity_error_m_s > 0:  # the stack's estimate wanders in the air only
+            plant.nav_error(self.rng, dt, rows=self.motors_on & ~self.landed)
+        plant.step(
+            acc,
+            None if np.isnan(vel).all() else vel,
+            reinit=~self.same_submode,
+            powered=self.motors_on,
+        )
         p_new, v_new, a_new = plant.p, plant.v, plant.a
         # ground contact: z = 0 is the take-off point's ground
         ground = (p_new[:, 2] >= 0.0) & (v_new[:, 2] >= 0.0)

@@ -276,3 +276,55 @@ def test_run_team_flies_the_plant_it_is_given_and_maps_the_legacy_keys():
     assert not np.array_equal(a.fine_pos_m, c.fine_pos_m)  # the lag is flown
     ideal = run_team(s, plant=PRESETS["ideal"])
     np.testing.assert_array_equal(ideal.fine_pos_m, c.fine_pos_m)
+
+
+def test_nav_error_moves_the_estimate_as_its_process_says_and_stays_bounded():
+    """The stack's estimate error (PX4 EKF2 on SIH): an Ornstein-Uhlenbeck velocity error whose
+    changes move the state. Open loop (acceleration 0, no velocity loop) the state's velocity is
+    the error itself: stationary std, per-period change and bound as stated."""
+    std, tau, ts = 0.15, 5.0, 0.2
+    p = PlantParams(nav_velocity_error_m_s=std, nav_velocity_error_tau_s=tau)
+    nv = 400
+    plant = Plant(p, np.zeros((nv, 3)), np.zeros((nv, 3)), ts)
+    rng = np.random.default_rng(1)
+    vs = []
+    for _ in range(200):
+        plant.nav_error(rng, ts)
+        plant.step(np.zeros((nv, 3)))
+        vs.append(plant.v.copy())
+    v = np.array(vs)  # (steps, nv, 3)
+    np.testing.assert_array_equal(v[..., 2], 0.0)  # horizontal only
+    late = v[100:, :, :2]  # 20 s: four correlation times, stationary
+    assert late.std() == pytest.approx(std, rel=0.1)
+    dv = np.diff(v[:, :, :2], axis=0)
+    assert dv.std() == pytest.approx(std * math.sqrt(1 - math.exp(-2 * ts / tau)), rel=0.1)
+    assert np.abs(v).max() <= p.bound_sigma * std + 1e-12
+    # rows not given keep their error and their state; no error, no draw (runs stay seeded)
+    q = Plant(p, np.zeros((2, 3)), np.zeros((2, 3)), ts)
+    q.nav_error(np.random.default_rng(2), ts, rows=np.array([True, False]))
+    assert np.any(q.v[0] != 0) and np.all(q.v[1] == 0)
+    r = np.random.default_rng(3)
+    Plant(PlantParams(), np.zeros((2, 3)), np.zeros((2, 3)), ts).nav_error(r, ts)
+    assert r.random() == np.random.default_rng(3).random()
+
+
+def test_a_velocity_loop_pulls_the_estimate_back():
+    """With velocity setpoints the stack regulates its estimate: the error's changes are undone
+    at the loop's rate, so the state's velocity error stays far below the open-loop one (this
+    is what PX4's velocity + feed-forward mode does with EKF2's corrections)."""
+    p = PRESETS["px4-sih-velff"]
+    assert p.nav_velocity_error_m_s > 0
+    nv, ts = 200, 0.02
+    plant = Plant(p, np.zeros((nv, 2)), np.zeros((nv, 2)), ts)
+    rng = np.random.default_rng(4)
+    err = []
+    for k in range(3000):
+        plant.nav_error(rng, ts)
+        plant.step(np.zeros((nv, 2)), np.zeros((nv, 2)))
+        if k >= 1000:
+            err.append(plant.v.copy())
+    # a P loop of gain kv high-passes the error: std e / sqrt(1 + kv tau) = 0.31 of the open
+    # loop's; the stack's dead time and I term make it somewhat larger, never the open loop's
+    ratio = float(np.std(err)) / p.nav_velocity_error_m_s
+    first_order = 1.0 / math.sqrt(1.0 + p.kv_vel_per_s * p.nav_velocity_error_tau_s)
+    assert 0.8 * first_order < ratio < 0.5

@@ -115,3 +115,29 @@ def test_drag_feedforward_comes_with_the_velff_preset_and_is_checked():
     d["model"]["drag_feedforward"] = -0.1
     with pytest.raises(ConfigError, match=r"x\.toml.*model\.drag_feedforward"):
         parse_scenario(d, "x.toml")
+
+
+def test_the_stacks_estimate_error_reaches_the_belief_and_widens_the_tube():
+    """PX4's estimate error is in its preset; a belief of the same plant covers it (a wider tube,
+    a lower robust speed), and [model] nav_velocity_error = 0 leaves it out, as
+    configs/launch_three_px4.toml does (the 5 ft box cannot hold it at formation speed)."""
+    from companion.robust_design import design_robust
+    from companion.sets import design_sets
+
+    d = _doc()  # feet
+    d["plant"] = {"preset": "px4-sih-velff"}
+    s = parse_scenario(d, "x.toml")
+    assert s.plant.nav_velocity_error_m_s == pytest.approx(0.15)
+    assert s.belief.nav_velocity_error_m_s == s.plant.nav_velocity_error_m_s
+    d["model"]["nav_velocity_error"] = 0.0
+    s0 = parse_scenario(d, "x.toml")
+    assert s0.belief.nav_velocity_error_m_s == 0.0 and s0.plant.nav_velocity_error_m_s > 0
+    wide = design_robust(s, design_sets(s)).tube
+    narrow = design_robust(s0, design_sets(s0)).tube
+    assert wide.e_vel_m_s > 2 * narrow.e_vel_m_s and wide.e_pos_m > 2 * narrow.e_pos_m
+    # in the file's units, and checked
+    d["plant"]["nav_velocity_error"] = 0.5  # ft/s
+    assert parse_scenario(d, "x.toml").plant.nav_velocity_error_m_s == pytest.approx(0.5 * FT)
+    d["plant"]["nav_velocity_error"] = -1.0
+    with pytest.raises(ConfigError, match=r"x\.toml.*plant\.nav_velocity_error"):
+        parse_scenario(d, "x.toml")

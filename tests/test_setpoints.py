@@ -58,8 +58,11 @@ def test_drag_feedforward_is_the_plants_drag_law():
 def test_sim_sends_the_feedforward_and_reaches_formation_on_px4():
     """launch_three on the PX4 SIH plant with velocity + feed-forward setpoints: with the
     preset's drag law fed forward the team joins; without it (same belief) PX4's velocity loop
-    trails the plan by drag v / kv and the tube breaks (emergencies)."""
+    trails the plan by drag v / kv and the tube breaks (emergencies). The preset's estimate
+    error is left out here: it is a disturbance of its own (test_plant), not the drag law."""
     s = load_scenario("configs/launch_three_px4.toml")
+    assert s.plant.nav_velocity_error_m_s > 0  # the preset has it; this test flies without
+    s = dataclasses.replace(s, plant=dataclasses.replace(s.plant, nav_velocity_error_m_s=0.0))
     ident = IDENTIFIED_BELIEFS["px4-sih-velff"]
     assert s.belief.drag_ff_per_s == ident["drag_ff_per_s"]
     assert s.belief.drag_ff_quad_per_m == ident["drag_ff_quad_per_m"]

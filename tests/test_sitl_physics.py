@@ -187,3 +187,24 @@ def test_armed_on_the_ground_a_px4_vehicle_idles_whatever_its_altitude_hold_erro
         fleet.step()
     assert not fleet.landed.any()
     np.testing.assert_allclose(fleet.p[:, 2], -5.0 + fleet.plant.alt_bias_m, atol=0.05)
+
+
+def test_disarmed_on_the_ground_a_px4_vehicle_stays_put():
+    """No thrust, no thrust-model error: PX4's climb bias with acceleration-only commands used to
+    lift a disarmed vehicle too. It crept up, hopped, flickered "in air" every 2 s, and a
+    take-off that came during a hop was answered "already flying" (start-up timed out in 5 of
+    12 loaded emulator launches)."""
+    from companion.plant import PRESETS
+
+    p = PRESETS["px4-sih-accel"]
+    assert p.climb_bias_m_s2 < 0  # the term this is about
+    n = 4
+    fleet = Fleet(n, PhysicsParams(dt_s=0.01, plant=p, seed=3), np.zeros((n, 3)), np.zeros((n, 3)))
+    assert not fleet.motors_on.any()
+    landed_all_along = np.ones(n, dtype=bool)
+    for _ in range(1000):  # 10 s disarmed on the ground
+        fleet.step()
+        landed_all_along &= fleet.landed
+    assert landed_all_along.all()
+    np.testing.assert_allclose(fleet.p, 0.0)
+    np.testing.assert_allclose(fleet.v, 0.0)

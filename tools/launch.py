@@ -175,8 +175,9 @@ def launch(
     on_ready : callable(dict), optional
         Called once flying with ``{"procs": {id: Popen}, "t0_s", "clock_ref", ...}`` (tests).
     setpoint_mode : str, optional
-        Companions' ``--setpoint``: default "accel" on the emulator (as ``formation sim``), "auto"
-        (the stack's default, docs/DEPLOYMENT.md) with a fleet.
+        Companions' ``--setpoint``: default on the emulator what ``formation sim`` flies (the
+        ``[plant]`` preset's mode, else "accel"), "auto" (the stack's default,
+        docs/DEPLOYMENT.md) with a fleet.
     fleet : path or tools.fleet.Fleet, optional
         Fly these autopilots instead of starting the emulator (``flavour``, ``base_port``,
         ``tau_s`` and ``airborne`` are then unused; ``speedup`` must be 1). Each is checked
@@ -288,9 +289,7 @@ def launch(
                 "--run-up",
                 str(run_up_s),
                 "--setpoint",
-                # an emulator launch flies acceleration setpoints as formation sim does (the
-                # paper launch matches sim); a fleet gets each stack's default (PX4 velaccel)
-                setpoint_mode or ("auto" if fleet is not None else "accel"),
+                setpoint_mode or _default_setpoint(scenario, fleet is not None),
                 "--log-level",
                 "INFO",
             ]
@@ -375,6 +374,19 @@ def launch(
         gcs=gcs,
     )
     return LaunchResult(out, summary, codes, statuses)
+
+
+def _default_setpoint(scenario: Scenario, fleet: bool) -> str:
+    """The companions' ``--setpoint`` when the caller gives none: with a fleet each stack's
+    default ("auto": PX4 velaccel); on the emulator what ``formation sim`` flies for the
+    scenario's ``[plant]``, so sim, emulator and fleet fly the same setpoints: its preset's mode
+    (px4-sih-velff: velocity + feed-forward), else acceleration setpoints (the paper launch)."""
+    if fleet:
+        return "auto"
+    from companion.plant import PRESETS
+
+    pp = PRESETS.get(scenario.plant.preset)
+    return "velaccel" if pp is not None and pp.setpoint_mode == "velocity_ff" else "accel"
 
 
 def _spawn_sitl(cfg, scenario, out, flavour, speedup, base, tau_s, airborne) -> subprocess.Popen:

@@ -10,7 +10,8 @@ hover, then every logged setpoint sent as SET_POSITION_TARGET_LOCAL_NED at its l
 50 Hz. The emulator's horizontal velocity is compared with the real one over the comparison
 window of :mod:`tools.fit_stacks` (RMS of the error vector's length). The replay starts from the
 measured velocity at its first setpoint (the real hover drifted up to 0.05 m/s); that is the only
-state set from outside.
+state set from outside. The preset's navigation error (a random term, :mod:`companion.plant`)
+is off in these replays.
 
 Opens UDP sockets on 127.0.0.1 (run it inside a private network namespace in tests).
 """
@@ -72,15 +73,20 @@ class _Gcs:
 
 
 def _world(flavour: str, plant: str | None):
-    from sitl.world import World
+    from companion.plant import PRESETS
+    from sitl.world import FLAVOUR_PLANT, World
 
     scenario = load_scenario(DEFAULT_CONFIG)
     stride = 1 if flavour == "px4" else 10
     kw = {}
     if plant == "legacy":
         kw["tau_s"] = 0.1
-    elif plant is not None:
-        kw["plant"] = plant
+    else:
+        # the stack's estimate error is random (the log holds the real flight's own draw of
+        # it): a step replay compares the deterministic response; the estimate error is held
+        # against team flights (docs/plants.md, tests/test_plant.py)
+        params = PRESETS[plant or FLAVOUR_PLANT[flavour]]
+        kw["plant"] = params.with_(nav_velocity_error_m_s=0.0)
     return World(scenario, flavour, base_port=free_port_range(1, stride), n_vehicles=1, **kw)
 
 
