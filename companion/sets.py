@@ -7,14 +7,9 @@ Xi (6)(8)
 
         |e_vel,i| <= v_er,   |(K e)_i| <= a_er,   |e_pos,i| <= r_er        (componentwise)
 
-    computed by the Gilbert-Tan iteration (E. G. Gilbert and K. T. Tan, "Linear systems with
-    state and control constraints: the theory and application of maximal output admissible
-    sets", IEEE TAC 36(9), 1991): ``O_0 = {|Y e| <= y}``, ``O_k = O_{k-1} ∩ {|Y A_cl^k e| <= y}``,
-    stopping at the first k whose new rows are all redundant for ``O_{k-1}``, which then equals
-    ``O_inf``. Redundancy is decided by linear programs (HiGHS through
-    :func:`scipy.optimize.linprog`), and a final pass removes rows made redundant by later ones.
-    The set is symmetric (``e in Xi <=> -e in Xi``), so every row is kept as a pair
-    ``-1 <= g' e <= 1`` and one LP decides both halves.
+    computed by :func:`companion.sets_polytope.maximal_invariant_set` (the Gilbert-Tan
+    iteration, rows decided redundant by LPs; see that module). The set is symmetric
+    (``e in Xi <=> -e in Xi``), so every row is kept as a pair ``-1 <= g' e <= 1``.
 
     With diagonal weights the closed loop and the constraints decouple per axis, so Xi is the
     Cartesian product of per-axis sets. Both are computed: :attr:`SetsDesign.xi` by the
@@ -37,24 +32,42 @@ Time-optimal bound
 Protection zone (Section V, Fig. 2b)
     See :func:`protection_zone` for the derivation of the half-width.
 
+Validation
+    :func:`design_sets_for` validates every design it returns by simulation
+    (:func:`companion.sets_validation.validate`: stops from Xi, tightness of Xi_v, two-vehicle
+    encounters at zone distance).
+
+Layout: this module holds the emergency-stop design (:class:`SetsDesign`, Xi_v, the bounds,
+the protection zone, the cache, weight tuning); the generic polytope machinery (Gilbert-Tan,
+redundancy removal, vertices, containment) is :mod:`companion.sets_polytope` and the
+simulation check :mod:`companion.sets_validation`. Every name of both is importable from here.
+
 Pure apart from ``time.perf_counter`` for the reported computation times; no I/O.
 """
 
 from __future__ import annotations
 
 import hashlib
-import logging
 import time
 from dataclasses import dataclass, replace
-from itertools import product
 
 import numpy as np
 from scipy.optimize import linprog
-from scipy.spatial import HalfspaceIntersection
 
 from companion.config import EmergencyWeights, Limits, ProtectionConfig, Scenario
 from companion.emergency import EmergencyController, lqr_gain
 from companion.model import LinearModel, double_integrator
+from companion.sets_polytope import (  # _LP, _normalize, _prune: companion.robust* import them here
+    _LP,
+    InvariantSet,
+    SetComputationError,
+    _prune,
+    maximal_invariant_set,
+    set_contains_set,
+    vertices,
+)
+from companion.sets_polytope import _normalize as _normalize
+from companion.sets_validation import Validation, validate
 
 __all__ = [
     "SetComputationError",
@@ -79,56 +92,7 @@ __all__ = [
     "clear_cache",
 ]
 
-log = logging.getLogger(__name__)
-
-_TOL = 1e-9  # redundancy / containment tolerance on normalized rows (right-hand side 1)
-
-
-class SetComputationError(RuntimeError):
-    """The Gilbert-Tan iteration did not terminate, or an LP failed unexpectedly."""
-
-
 # ----------------------------------------------------------------------------------- data types
-
-
-@dataclass(frozen=True)
-class InvariantSet:
-    """A polytope ``{x : H x <= h}`` (here symmetric, rows normalized so that ``h = 1``).
-
-    Parameters
-    ----------
-    H : ndarray, shape (k, d)
-    h : ndarray, shape (k,)
-    iterations : int
-        Gilbert-Tan iterations until the new rows were redundant (the determinedness index).
-    computation_s : float
-        Wall time of the computation [s].
-    rows_generated : int
-        Half-spaces considered (before the LP redundancy checks), counting +/- pairs as two.
-    lp_solves : int
-        Linear programs solved.
-    """
-
-    H: np.ndarray
-    h: np.ndarray
-    iterations: int
-    computation_s: float
-    rows_generated: int = 0
-    lp_solves: int = 0
-
-    @property
-    def n_halfspaces(self) -> int:
-        return int(self.H.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.H.shape[1])
-
-    def contains(self, x: np.ndarray, tol: float = 1e-9) -> bool | np.ndarray:
-        """Membership ``H x <= h + tol``; x shape (d,) -> bool, (q, d) -> (q,) bool."""
-        x = np.asarray(x, dtype=float)
-        ok = np.all(x @ self.H.T <= self.h + tol, axis=-1)
-        return bool(ok) if ok.ndim == 0 else ok
 
 
 @dataclass(frozen=True)
@@ -167,30 +131,6 @@ class ProtectionZone:
     emergency_box_m: float  # r_er of (8)
     collision_half_m: float  # collision distance / 2
     min_separation_m: float  # optional extra separation (the zone holds half of it)
-
-
-@dataclass(frozen=True)
-class Validation:
-    """Result of :func:`validate`; every count of violations should be zero and tight true."""
-
-    samples: int  # stops simulated from points of Xi
-    vertices: int  # of which vertices of Xi
-    violations: int  # samples whose stop left the emergency box or a limit
-    steps: int  # steps simulated per stop (10x settling)
-    settling_steps: int  # 2 % settling of the closed loop
-    max_position_m: float  # largest |p - p(t_e)|_inf seen over all stops
-    max_speed_m_s: float
-    max_accel_m_s2: float
-    tight_axes: int  # axes where a start 1 % beyond the Xi_v bound violates a limit
-    n_axes: int
-    zone_trials: int  # two-vehicle protection-zone simulations
-    zone_violations: int  # trials where the pair came closer than the collision distance
-    zone_min_distance_m: float  # smallest distance seen in those trials
-    neighbour_overshoot_m: float  # how far the stepping neighbour left its emergency box
-
-    @property
-    def ok(self) -> bool:
-        return self.violations == 0 and self.zone_violations == 0 and self.tight_axes == self.n_axes
 
 
 @dataclass(frozen=True)
@@ -245,165 +185,7 @@ class SetsDesign:
         return float(np.min(self.xi_v.box_bound_m_s) / self.time_optimal_v_max_m_s)
 
 
-# ----------------------------------------------------------------------------------------- LPs
-
-
-class _LP:
-    """Counts LP solves; ``max c' x  s.t. |G x| <= 1`` by HiGHS."""
-
-    def __init__(self) -> None:
-        self.solves = 0
-
-    def maximize(self, c: np.ndarray, G: np.ndarray) -> tuple[float, np.ndarray | None]:
-        self.solves += 1
-        k = G.shape[0]
-        res = linprog(
-            -c,
-            A_ub=np.vstack([G, -G]),
-            b_ub=np.ones(2 * k),
-            bounds=(None, None),
-            method="highs",
-        )
-        if res.status == 3:  # unbounded: the row cuts the set
-            return np.inf, None
-        if res.status != 0:
-            raise SetComputationError(f"LP failed: {res.message}")
-        return -float(res.fun), np.asarray(res.x)
-
-
-def _normalize(Y: np.ndarray, y: np.ndarray) -> np.ndarray:
-    y = np.asarray(y, dtype=float)
-    if np.any(y <= 0):
-        raise ValueError("constraint bounds must be positive")
-    return np.asarray(Y, dtype=float) / y[:, None]
-
-
-def _symmetric_set(G: np.ndarray, iterations: int, t0: float, generated: int, lps: int):
-    G = np.asarray(G)
-    H = np.vstack([G, -G])
-    h = np.ones(H.shape[0])
-    H.setflags(write=False)
-    h.setflags(write=False)
-    return InvariantSet(H, h, iterations, time.perf_counter() - t0, 2 * generated, lps)
-
-
-def _dedupe_parallel(G: np.ndarray) -> np.ndarray:
-    """Of rows with the same direction (up to sign) keep the one with the largest norm.
-
-    For ``|g x| <= 1`` a larger multiple of the same direction is the tighter row, so this is
-    an exact, LP-free redundancy removal.
-    """
-    norms = np.linalg.norm(G, axis=1)
-    G, norms = G[norms > 1e-14], norms[norms > 1e-14]
-    U = G / norms[:, None]
-    first = np.argmax(np.abs(U) > 1e-12, axis=1)
-    U = U * np.sign(U[np.arange(len(U)), first])[:, None]  # canonical sign
-    order = np.lexsort(np.round(U, 10).T[::-1])
-    keep: list[int] = []
-    for i in order:
-        if keep and np.allclose(U[i], U[keep[-1]], atol=1e-10, rtol=0):
-            if norms[i] > norms[keep[-1]]:
-                keep[-1] = i
-        else:
-            keep.append(i)
-    return G[sorted(keep)]
-
-
-def _prune(G: np.ndarray, lp: _LP, tol: float = _TOL) -> np.ndarray:
-    """Remove rows of ``|G x| <= 1`` that are implied by the others (one LP per row)."""
-    keep = list(_dedupe_parallel(np.asarray(G, dtype=float)))
-    i = 0
-    while i < len(keep):
-        others = np.array(keep[:i] + keep[i + 1 :])
-        if len(others) == 0:
-            break
-        val, _ = lp.maximize(keep[i], others)
-        if val <= 1.0 + tol:
-            keep.pop(i)
-        else:
-            i += 1
-    return np.array(keep)
-
-
-def maximal_invariant_set(
-    A_cl: np.ndarray,
-    Y: np.ndarray,
-    y: np.ndarray,
-    *,
-    max_iterations: int = 2000,
-    tol: float = _TOL,
-) -> InvariantSet:
-    """Maximal positively invariant set of ``e+ = A_cl e`` inside ``|Y e| <= y`` (Gilbert-Tan).
-
-    Parameters
-    ----------
-    A_cl : ndarray, shape (d, d)
-        Schur-stable closed-loop matrix.
-    Y : ndarray, shape (q, d)
-        Constraint rows (symmetric: ``-y <= Y e <= y``).
-    y : ndarray, shape (q,)
-        Positive bounds.
-    max_iterations : int
-    tol : float
-        A row ``g' e <= 1`` is redundant when its maximum over the current set is ``<= 1 + tol``.
-
-    Returns
-    -------
-    InvariantSet
-        Rows normalized to right-hand side 1, redundant rows removed.
-
-    Raises
-    ------
-    SetComputationError
-        If the iteration does not terminate within ``max_iterations``.
-    """
-    t0 = time.perf_counter()
-    A_cl = np.asarray(A_cl, dtype=float)
-    d = A_cl.shape[0]
-    lp = _LP()
-    M = _normalize(Y, y)
-    G = [g for g in M if np.linalg.norm(g) > 1e-14]
-    generated = len(M)
-    pool = np.zeros((1, d))  # points known to lie in the current set
-    box = np.full(d, np.inf)  # outer bounding box half-widths of the current set
-
-    def refresh_box() -> None:
-        nonlocal pool
-        Gm = np.array(G)
-        for i in range(d):
-            val, x = lp.maximize(np.eye(d)[i], Gm)
-            box[i] = val
-            if x is not None:
-                pool = np.vstack([pool, x])
-
-    refresh_box()
-    for k in range(1, max_iterations + 1):
-        M = M @ A_cl
-        generated += len(M)
-        added = False
-        for g in M:
-            a = np.abs(g)
-            if np.linalg.norm(g) <= 1e-14:
-                continue
-            fin = a > 0
-            if np.all(np.isfinite(box[fin])) and float(a[fin] @ box[fin]) <= 1.0 + tol:
-                continue  # redundant by the bounding box, no LP needed
-            if np.max(np.abs(pool @ g)) <= 1.0 + tol:
-                val, x = lp.maximize(g, np.array(G))
-                if val <= 1.0 + tol:
-                    continue
-                if x is not None:
-                    pool = np.vstack([pool, x / val])  # on the new boundary, inside
-            G.append(g)
-            pool = pool[np.abs(pool @ g) <= 1.0 + tol]
-            added = True
-        if not added:
-            Gp = _prune(np.array(G), lp, tol)
-            log.debug("Gilbert-Tan: d=%d, %d iterations, %d rows", d, k, len(Gp))
-            return _symmetric_set(Gp, k, t0, generated, lp.solves)
-        if k % 4 == 0:
-            refresh_box()
-    raise SetComputationError(f"Gilbert-Tan iteration did not terminate in {max_iterations} steps")
+# ---------------------------------------------------------------- Xi, Xi_v, bounds, protection zone
 
 
 def constraint_rows(
@@ -587,36 +369,6 @@ def protection_zone(
     return ProtectionZone(float(w), float(d), float(limits.emergency_box_m), float(c2), float(s))
 
 
-# ------------------------------------------------------------------------------ set comparisons
-
-
-def set_contains_set(outer: InvariantSet, inner: InvariantSet, tol: float = 1e-7) -> bool:
-    """True when ``inner`` is a subset of ``outer`` (one LP per row of ``outer``)."""
-    for H_row, h_row in zip(outer.H, outer.h, strict=True):
-        res = linprog(-H_row, A_ub=inner.H, b_ub=inner.h, bounds=(None, None), method="highs")
-        if res.status == 3:
-            return False
-        if res.status != 0:
-            raise SetComputationError(f"LP failed: {res.message}")
-        if -res.fun > h_row + tol * max(1.0, abs(h_row)):
-            return False
-    return True
-
-
-def vertices(xi: InvariantSet) -> np.ndarray:
-    """Vertices of a bounded polytope containing the origin in its interior, shape (q, d)."""
-    hs = np.hstack([xi.H, -xi.h[:, None]])
-    if xi.dim == 1:
-        lo = -np.min(xi.h[xi.H[:, 0] < 0] / -xi.H[xi.H[:, 0] < 0, 0])
-        hi = np.min(xi.h[xi.H[:, 0] > 0] / xi.H[xi.H[:, 0] > 0, 0])
-        return np.array([[lo], [hi]])
-    V = HalfspaceIntersection(hs, np.zeros(xi.dim)).intersections
-    # de-duplicate (degenerate vertices are reported once per facet combination)
-    V = V[np.lexsort(np.round(V, 9).T[::-1])]
-    keep = np.r_[True, np.any(np.abs(np.diff(V, axis=0)) > 1e-9, axis=1)]
-    return V[keep]
-
-
 # ------------------------------------------------------------------------------------- design
 
 
@@ -773,191 +525,6 @@ def design_sets(
         scenario.protection,
         n_samples=n_samples,
         seed=scenario.sim.seed,
-    )
-
-
-# ---------------------------------------------------------------------------------- validation
-
-
-def _full_vertices(design: SetsDesign, rng: np.random.Generator, budget: int) -> np.ndarray:
-    """Vertices of Xi in the full state (all of them if there are at most ``budget``)."""
-    n = design.model.n_states
-    if not design.decoupled:
-        return vertices(design.xi)
-    per_axis = [vertices(s) for s in design.xi_axes]
-    total = int(np.prod([len(v) for v in per_axis]))
-    if total <= budget:
-        combos = list(product(*[range(len(v)) for v in per_axis]))
-    else:  # every per-axis vertex at least once, the rest random (axes are independent)
-        m = max(len(v) for v in per_axis)
-        combos = [tuple(i % len(v) for v in per_axis) for i in range(m)]
-        extra = budget - m
-        combos += [tuple(int(rng.integers(len(v))) for v in per_axis) for _ in range(extra)]
-    out = np.zeros((len(combos), n))
-    for r, c in enumerate(combos):
-        for j, ix in enumerate(design.axis_index):
-            out[r, ix] = per_axis[j][c[j]]
-    return out
-
-
-def _sample_inside(xi: InvariantSet, lo, hi, count: int, rng: np.random.Generator) -> np.ndarray:
-    got: list[np.ndarray] = []
-    have = 0
-    for _ in range(1000):
-        if have >= count:
-            break
-        X = rng.uniform(lo, hi, size=(4 * count, len(lo)))
-        X = X[xi.contains(X, tol=0.0)]
-        got.append(X)
-        have += len(X)
-    if have < count:
-        raise SetComputationError("could not sample the interior of Xi")
-    return np.vstack(got)[:count]
-
-
-def _stop_excess(design: SetsDesign, X0: np.ndarray, steps: int) -> tuple[np.ndarray, ...]:
-    """Stops from error states X0 (q, n) for ``steps`` steps, streamed (no trajectory stored).
-
-    Returns
-    -------
-    excess : ndarray, shape (q,)
-        Largest relative excess over (3)(8) along each stop (``<= 0`` means within limits).
-    peak_p, peak_v, peak_a : float
-        Largest |position error|, |speed|, |emergency input| over all stops.
-    """
-    m, L = design.model, design.limits
-    A_cl_T = design.controller.closed_loop_A.T
-    K_T = design.controller.K.T
-    x = np.asarray(X0, dtype=float)
-    peak = np.abs(x)
-    peak_u = np.abs(x @ K_T)
-    for _ in range(steps):
-        x = x @ A_cl_T
-        np.maximum(peak, np.abs(x), out=peak)
-        np.maximum(peak_u, np.abs(x @ K_T), out=peak_u)
-    p = peak[:, m.pos].max(axis=1)
-    v = peak[:, m.vel].max(axis=1)
-    a = peak_u.max(axis=1)
-    excess = (
-        np.maximum(np.maximum(p / L.emergency_box_m, v / L.v_emergency_m_s), a / L.a_emergency_m_s2)
-        - 1.0
-    )
-    return excess, float(p.max()), float(v.max()), float(a.max())
-
-
-def _zone_trials(design: SetsDesign, rng: np.random.Generator, trials: int, steps: int):
-    """Two vehicles at protection-zone distance; i stops, j makes one worst-case step first.
-
-    All trials are simulated at once. Returns (trials, violations, min distance, overshoot).
-    """
-    m, L = design.model, design.limits
-    na, Ts = m.n_axes, m.period_s
-    w = design.zone.half_width_m
-    b = design.xi_v.box_bound_m_s
-    ctrl = design.controller
-    t = np.arange(trials)
-    axis = t % na
-    sign = np.where((t // na) % 2 == 0, 1.0, -1.0)
-    head_on = t < 2 * na  # deterministic worst cases first: head-on at the Xi_v bound
-    pj = np.where(head_on[:, None], 0.0, rng.uniform(-2 * w, 2 * w, (trials, na)))
-    pj[t, axis] = sign * 2 * w
-    toward = -np.sign(pj)
-    toward[toward == 0] = 1.0
-    vi = np.where(head_on[:, None], -toward * b, rng.uniform(-b, b, (trials, na)))
-    vj = np.where(head_on[:, None], toward * b, rng.uniform(-b, b, (trials, na)))
-    vi[t, axis] = -toward[t, axis] * b[axis]  # closing at the bound along the separating axis
-    vj[t, axis] = toward[t, axis] * b[axis]
-    xi0 = np.zeros((trials, m.n_states))
-    xj0 = np.zeros((trials, m.n_states))
-    xi0[:, m.vel] = vi
-    xj0[:, m.pos], xj0[:, m.vel] = pj, vj
-    uj = np.zeros((trials, m.n_inputs))
-    uj[:, :na] = toward * L.a_emergency_m_s2  # worst-case step straight at i
-    xj1 = m.step(xj0, uj)
-    ri, rj = ctrl.reference(xi0), ctrl.reference(xj1)
-    ti = ctrl.simulate(xi0, ri, steps + 1)  # (steps + 2, trials, n)
-    tj = np.concatenate([xj0[None], ctrl.simulate(xj1, rj, steps)])
-    ui = ctrl.u(ti[:-1], ri)
-    uj_all = np.concatenate([uj[None], ctrl.u(tj[1:-1], rj)])
-    overshoot = float(np.max(np.abs(tj[1:, :, m.pos] - rj[None, :, m.pos]))) - L.emergency_box_m
-    if m.name == "double_integrator":  # also between samples (ZOH accelerations)
-        sub = 10
-        fine = double_integrator(Ts / sub, na)
-        pi_f = _fine_positions(fine, ti, ui, sub)
-        pj_f = _fine_positions(fine, tj, uj_all, sub)
-    else:
-        pi_f, pj_f = ti[..., m.pos], tj[..., m.pos]
-    dist = np.min(np.linalg.norm(pi_f - pj_f, axis=-1), axis=0)  # (trials,)
-    bad = int(np.sum(dist < design.protection.collision_distance_m))
-    return trials, bad, float(np.min(dist)), max(overshoot, 0.0)
-
-
-def _fine_positions(fine: LinearModel, traj: np.ndarray, inputs: np.ndarray, sub: int):
-    """Positions at ``sub`` points per period: traj (T + 1, q, n), inputs (T, q, m)."""
-    na = fine.n_axes
-    pts = [traj[:-1, :, :na]]
-    xs = traj[:-1, :, : 2 * na]
-    for _ in range(1, sub):
-        xs = xs @ fine.A.T + inputs[..., :na] @ fine.B.T
-        pts.append(xs[..., :na])
-    pts.append(traj[-1:, :, :na])
-    return np.concatenate(pts)
-
-
-def validate(design: SetsDesign, n_samples: int = 1000, seed: int = 0) -> Validation:
-    """Simulate emergency stops from Xi and two-vehicle encounters at zone distance.
-
-    1. The vertices of Xi (all of them if there are at most ``n_samples``, else every per-axis
-       vertex and random combinations) and ``n_samples`` uniform samples of Xi are stopped by
-       (5) for 10x the 2 % settling time; each stop must keep ``|p - p(t_e)|_inf <= r_er``,
-       ``|v| <= v_er`` and ``|K e| <= a_er`` (relative tolerance 1e-7).
-    2. Tightness: a start at position 0 with speed 1.01 times the Xi_v bound of one axis (0 on
-       the others) must violate some limit, for every axis.
-    3. Protection zone: vehicle i stops at once; vehicle j, ``2 w`` away along some axis (random
-       offsets on the others, speeds in the Xi_v box, head-on at the bound first), first makes
-       one step with ``a_er`` straight at i and then stops; their distance, also between samples,
-       must never fall below the collision distance.
-
-    Parameters
-    ----------
-    design : SetsDesign
-    n_samples : int
-        Uniform samples of Xi (simulated in addition to its vertices).
-    seed : int
-
-    Returns
-    -------
-    Validation
-    """
-    rng = np.random.default_rng(seed)
-    m = design.model
-    settling = design.controller.settling_steps(0.02)
-    steps = 10 * settling
-    V = _full_vertices(design, rng, budget=max(n_samples, 1))
-    lo, hi = V.min(axis=0), V.max(axis=0)
-    X = np.vstack([V, _sample_inside(design.xi, lo, hi, n_samples, rng)])
-    excess, peak_p, peak_v, peak_a = _stop_excess(design, X, steps)
-    violations = int(np.sum(excess > 1e-7))
-    b = design.xi_v.box_bound_m_s
-    starts = np.zeros((m.n_axes, m.n_states))
-    starts[np.arange(m.n_axes), m.vel.start + np.arange(m.n_axes)] = 1.01 * b
-    tight = int(np.sum(_stop_excess(design, starts, steps)[0] > 1e-9))
-    trials, bad, min_d, over = _zone_trials(design, rng, 12 * m.n_axes + 40, steps)
-    return Validation(
-        samples=int(len(X)),
-        vertices=int(len(V)),
-        violations=violations,
-        steps=steps,
-        settling_steps=settling,
-        max_position_m=peak_p,
-        max_speed_m_s=peak_v,
-        max_accel_m_s2=peak_a,
-        tight_axes=tight,
-        n_axes=m.n_axes,
-        zone_trials=trials,
-        zone_violations=bad,
-        zone_min_distance_m=float(min_d),
-        neighbour_overshoot_m=float(over),
     )
 
 
