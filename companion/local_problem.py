@@ -76,8 +76,9 @@ Formulation (the only place where each constraint family lives is
   otherwise the side that separates them now. Each non-preferred binary of the pair costs
   ``w_right_of_way`` per step, so i's prediction of j agrees with j's own plan more often.
 
-Solving (``LocalProblem.solve``): an instance whose binaries are all fixed by pruning is a pure
-LP, solved on the structure's model after changing bounds, row bounds, costs and big-M
+Solving (``LocalProblem.solve`` in :mod:`companion.local_problem_solver`, over the HiGHS models
+of :mod:`companion.local_problem_highs`): an instance whose binaries are all fixed by pruning is a
+pure LP, solved on the structure's model after changing bounds, row bounds, costs and big-M
 coefficients in batches (``changeColsBounds``, ``changeRowsBounds``, ``changeColsCost``,
 ``changeCoeff``), hot-started from the previous step. An instance with free binaries goes to a
 second HiGHS object that holds only its *reduced LP* (our own exact presolve): columns fixed by
