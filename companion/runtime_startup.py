@@ -4,8 +4,9 @@
 Start-up: the autopilot's HEARTBEAT, its streams, the local origin, a valid state, then arm and
 take-off to the team frame's altitude unless already airborne, each with its timeout. Staging:
 velocity setpoints towards the hold point (``run_up_s`` before the start position, along the
-start velocity), the start time ``t0`` from the start file, and the "ready" test. Failures
-raise :class:`_StartupFailed`; a stop request during either raises :class:`_Stop`.
+start velocity), the start time ``t0`` from the start file, and the "ready" test. Start-up
+failures raise :class:`_StartupFailed`, a stop request while it waits :class:`_Stop` (the loop
+in :mod:`companion.runtime` handles both).
 """
 
 from __future__ import annotations

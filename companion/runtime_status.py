@@ -1,7 +1,8 @@
 """The status file of a companion (:class:`RuntimeStatus`, a base of
 :class:`companion.runtime.CompanionRuntime`): phase, readiness, step and lateness statistics,
-keep-alive, boot clock, peers and link counters as one JSON object, rewritten atomically on
-every phase change (``formation launch`` and the benchmarks read it).
+keep-alive, boot clock, peers and link counters as one JSON object, rewritten atomically
+(``os.replace``) at every phase change and milestone (``formation launch`` and the benchmarks
+read it).
 """
 
 from __future__ import annotations
