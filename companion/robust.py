@@ -69,6 +69,7 @@ __all__ = [
     "robust_xi",
     "RobustValidation",
     "validate_robust_xi",
+    "reanchor_nominal",
 ]
 
 _TAIL = 1e-9  # impulse-response sums stop once a term and the geometric tail are below this
@@ -732,3 +733,59 @@ def validate_robust_xi(
         violations += int(bad.sum())
         n_seq += m
     return RobustValidation(len(X0), n_seq, violations, worst, checks, check_bad, stochastic)
+
+
+def reanchor_nominal(
+    z: np.ndarray, xh: np.ndarray, band: np.ndarray, H_rest: np.ndarray, n_axes: int
+) -> tuple[np.ndarray, bool]:
+    """The nominal state to plan from when the estimate has left its tube.
+
+    The tube argument needs two things of the nominal state ``z`` P_i(t) plans from: the true
+    state lies in the tube around it (the estimate within ``band``, the tube plus ``kappa``
+    sigma of the estimation error, per state), and it is an admissible initial state of
+    P_i(t): the robust (16c) rows ``|H_rest z[n:]| <= 1`` (velocity and further states), which
+    put every true state of its tube inside Xi_R. While the estimate stays in its band, the
+    previous plan's ``x_1`` has both. When it leaves it, the nearest point of the band is not
+    enough: a plan rides the (16c) boundary, and the point the band reaches is then outside
+    it, P_i(t) infeasible at k = 0 and an emergency for a disturbance the design covers.
+
+    This returns the point of ``{z' : |z' - xh| <= band, |H_rest z'[n:]| <= 1}`` closest to
+    ``z`` (sum of ``|z' - z| / band``; componentwise clipping when that is already
+    admissible), and True. When the set is empty, no admissible nominal state is consistent
+    with the estimate: the true state may be outside Xi_R, and the clipped point is returned
+    with False (P_i(t) then decides: the emergency stop).
+
+    Shapes: ``z``, ``xh``, ``band`` (nx,) in LinearModel layout; ``H_rest`` (r, nx - n).
+    """
+    z = np.asarray(z, dtype=float)
+    xh = np.asarray(xh, dtype=float)
+    band = np.asarray(band, dtype=float)
+    clipped = xh + np.clip(z - xh, -band, band)
+    H = np.asarray(H_rest, dtype=float)
+    n = int(n_axes)
+    if H.size == 0 or np.all(np.abs(H @ clipped[n:]) <= 1.0):
+        return clipped, True
+    from scipy.optimize import linprog
+
+    nx = z.size
+    w = 1.0 / np.maximum(band, 1e-9)
+    # variables [z' (nx), t (nx)]: t >= |z' - z|
+    c = np.concatenate([np.zeros(nx), w])
+    eye = np.eye(nx)
+    Hf = np.zeros((H.shape[0], nx))
+    Hf[:, n:] = H
+    A_ub = np.block(
+        [
+            [eye, -eye],
+            [-eye, -eye],
+            [Hf, np.zeros_like(Hf)],
+            [-Hf, np.zeros_like(Hf)],
+        ]
+    )
+    one = np.ones(H.shape[0]) * (1.0 - 1e-9)
+    b_ub = np.concatenate([z, -z, one, one])
+    bounds = [(lo, hi) for lo, hi in zip(xh - band, xh + band, strict=True)] + [(0, None)] * nx
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
+    if res.status != 0:
+        return clipped, False
+    return np.asarray(res.x[:nx], dtype=float), True

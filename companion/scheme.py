@@ -49,6 +49,7 @@ from companion.local_problem import (
     SolveStatus,
 )
 from companion.recovery import DeadlockRecovery, Directive, RecoverySettings
+from companion.robust import reanchor_nominal
 from companion.robust_design import RobustDesign, design_robust_cached
 from companion.sets import SetsDesign, design_sets
 
@@ -343,8 +344,8 @@ class VehicleScheme:
 
     def _into_tube(self, z: np.ndarray, xh: np.ndarray) -> np.ndarray:
         """The nominal state to plan from: ``z`` while the estimate is in its tube, else the
-        nearest point of the tube around the estimate (a disturbance beyond its bound; counted
-        in ``tube_resets``). The tube bounds the true state; the estimate adds its own error
+        nearest point of the tube around the estimate that satisfies (16c) (a disturbance
+        beyond its bound; counted in ``tube_resets``; :func:`companion.robust.reanchor_nominal`). The tube bounds the true state; the estimate adds its own error
         (kappa sigma, larger while the filter is still converging after its start)."""
         tb = self.robust.tube
         est = self.robust.kappa * np.maximum(self.estimator.sigma, self.robust.filt.error_sigma)
@@ -354,7 +355,8 @@ class VehicleScheme:
         if np.all(np.abs(d) <= B):
             return z
         self.tube_resets += 1
-        return xh + np.clip(d, -B, B)
+        # the nearest point of the band that is also an admissible start of P_i(t) (16c)
+        return reanchor_nominal(z, xh, B, self.params.xi_v_H, self.n_axes)[0]
 
     def _ancillary(self, e: np.ndarray) -> np.ndarray:
         """Tube feedback ``K_t (x_hat - z)`` per axis, (n_axes,)."""
