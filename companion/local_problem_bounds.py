@@ -17,6 +17,7 @@ from companion.model import LinearModel
 
 __all__ = [
     "emergency_rollout",
+    "free_response_spread",
     "reachable_intervals",
     "reachable_outputs_linear",
     "reachable_intervals_linear",
@@ -126,6 +127,27 @@ def reachable_outputs_linear(
     free, spread = hit
     centre = np.einsum("kaj,mj->mka", free, np.asarray(x0, dtype=float))
     return centre, a_max * spread
+
+
+def free_response_spread(
+    model: LinearModel, C: np.ndarray, spread: np.ndarray, horizon: int
+) -> np.ndarray:
+    """How far the outputs ``y_k = C x_k`` move when ``x_0`` moves within ``-+ spread``:
+    ``|C A^k| spread`` (the support function of the box), shape (m, N + 1, r) for ``spread``
+    (m, nx). Added to :func:`reachable_outputs_linear`'s half-widths, the ranges stay exact
+    outer bounds for an initial state known only within that box."""
+    C = np.asarray(C, dtype=float)
+    key = ("abs_free", model.A.tobytes(), C.tobytes(), C.shape, horizon)
+    free = _REACH_CACHE.get(key)
+    if free is None:
+        nx = model.n_states
+        free = np.empty((horizon + 1, C.shape[0], nx))
+        Ak = np.eye(nx)
+        for k in range(horizon + 1):
+            free[k] = np.abs(C @ Ak)
+            Ak = model.A @ Ak
+        _REACH_CACHE[key] = free
+    return np.einsum("kaj,mj->mka", free, np.asarray(spread, dtype=float))
 
 
 def reachable_intervals_linear(

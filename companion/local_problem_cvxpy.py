@@ -60,7 +60,10 @@ def solve_reference(
         u = cp.Variable((N, n))
         X.append(x)
         U.append(u)
-        cons.append(x[0] == X0[v])  # (16e)
+        if v > 0 and np.any(d["x0_spread"][v - 1] > 0):  # a stale neighbour: x_0 in its box
+            cons.append(cp.abs(x[0] - X0[v]) <= d["x0_spread"][v - 1])
+        else:
+            cons.append(x[0] == X0[v])  # (16e)
         for k in range(N):
             cons.append(x[k + 1] == A @ x[k] + B @ u[k])
         cons += [cp.abs(u) <= p.a_nominal_m_s2]  # (2)

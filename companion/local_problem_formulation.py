@@ -15,6 +15,7 @@ import numpy as np
 
 from companion.local_problem_bounds import (
     emergency_rollout,
+    free_response_spread,
     reachable_intervals,
     reachable_intervals_linear,
     reachable_outputs_linear,
@@ -134,6 +135,13 @@ def validate_input(params: LocalProblemParams, inp: LocalInput) -> dict:
     if len(ids) != k or len(set(ids) | {int(inp.self_id)}) != k + 1:
         raise ValueError("LocalInput.neighbour_ids: need k distinct ids, none equal to self_id")
     out["ids"] = (int(inp.self_id),) + ids
+    if inp.neighbour_x0_spread is None:
+        out["x0_spread"] = np.zeros((k, nx))
+    else:
+        sp = arr("neighbour_x0_spread", (k, nx))
+        if np.any(sp < 0):
+            raise ValueError("LocalInput.neighbour_x0_spread: half-widths must be >= 0")
+        out["x0_spread"] = np.where(em[:, None], 0.0, sp)  # an emergency rollout is exact
     return out
 
 
@@ -428,19 +436,31 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
     ns = st.ns
     em = np.concatenate([[False], d["emergency"]])
     X0 = np.vstack([d["x_self"][None], d["x_neighbours"]])
+    # a neighbour's x_0 known within a box (a stale peer state): a decision of P_i(t) there
+    S0 = np.vstack([np.zeros((1, X0.shape[1])), d["x0_spread"]])
+    spread = bool(np.any(S0 > 0))
     vbox = speed_boxes(p, relax)
     col_lb, col_ub, row_lb, row_ub = (a.copy() for a in _templates(st, p, relax, vbox))
     cost = st.cost.copy()
-    col_lb[st.X[:, 0]] = X0
-    col_ub[st.X[:, 0]] = X0
+    col_lb[st.X[:, 0]] = X0 - S0
+    col_ub[st.X[:, 0]] = X0 + S0
     em_states = {}
     traj_lo = np.empty((nv, N + 1, n))
     traj_hi = np.empty((nv, N + 1, n))
     nom = np.flatnonzero(~em)
     if p.n_states == 2 * n:
-        lo, hi = reachable_intervals(X0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None])
+        # the greedy extremes are monotone in the initial position and velocity
+        lo, _ = reachable_intervals(
+            X0[nom] - S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None]
+        )
+        _, hi = reachable_intervals(
+            X0[nom] + S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None]
+        )
     else:
         lo, hi = reachable_intervals_linear(p.model, X0[nom], N, p.a_nominal_m_s2)
+        if spread:
+            w = free_response_spread(p.model, np.eye(p.n_states)[:n], S0[nom], N)
+            lo, hi = lo - w, hi + w
     traj_lo[nom], traj_hi[nom] = lo, hi
     for v in np.flatnonzero(em):
         xs, us = emergency_rollout(p.model, p.K_emergency, X0[v], d["r_e"][v - 1], N)
@@ -464,8 +484,11 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
             # (its exact range, reachable_outputs_linear) cuts nothing off: left free, so the
             # reduced LP drops it (on the px4-sih-accel belief every such row, 2/3 of the LP)
             c, half = reachable_outputs_linear(p.model, st.xi_C, X0[nom], N, p.a_nominal_m_s2)
+            half = np.broadcast_to(half[None], c.shape)
+            if spread:
+                half = half + free_response_spread(p.model, st.xi_C, S0[nom], N)
             tol = 1e-9 * (1.0 + np.abs(ub_nom))
-            implied = (c + half[None] <= ub_nom - tol) & (c - half[None] >= lb_nom + tol)
+            implied = (c + half <= ub_nom - tol) & (c - half >= lb_nom + tol)
             implied[:, 0] = False  # k = 0 checks the measured state
             ub_nom[implied] = _INF
             lb_nom[implied] = -_INF
@@ -476,7 +499,14 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
         # k = 0 is the measured speed: outside the box, P_i(t) is infeasible (HiGHS's primal
         # feasibility tolerance, as the rows had)
         v0 = X0[nom, n : 2 * n]
-        x0_outside = bool(np.any(v0 > hi_b + _FEAS_TOL) or np.any(v0 < lo_b - _FEAS_TOL))
+        sv = S0[nom, n : 2 * n]
+        x0_outside = bool(
+            np.any(v0 - sv > hi_b + _FEAS_TOL) or np.any(v0 + sv < lo_b - _FEAS_TOL)
+        )
+        if spread and not x0_outside:  # a neighbour's free x_0: its velocity inside the box
+            vc = st.X[nom, 0, n : 2 * n]
+            col_lb[vc] = np.maximum(col_lb[vc], lo_b)
+            col_ub[vc] = np.maximum(np.minimum(col_ub[vc], hi_b), col_lb[vc])
     # 1-norm targets
     t = np.zeros(len(st.abs_kind))
     slots = np.vstack([d["slot_self"][None], d["slot_nb"]])

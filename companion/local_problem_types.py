@@ -181,6 +181,10 @@ class LocalInput:
     ``slot_self_m`` (n,), ``slot_neighbours_m`` (k, n), ``reference_m`` (N + 1, n) =
     r(t + k Ts), ``reference_velocity_m_s`` (n,), ``obstacles``
     (o, 2, n) boxes [min, max]. ``relax_xi_v``: hybrid speed relaxation (V-A).
+    ``neighbour_x0_spread`` (k, nx) or None: half-widths of the box a nominal neighbour's state
+    at k = 0 is known within (a peer state that is periods old: the neighbour has flown some
+    admissible input since, :meth:`companion.robust_design.RobustDesign.peer_states`); its
+    x_0 is then a decision of P_i(t) within ``x_neighbours -+ spread``. None or 0: exact.
     """
 
     x_self: np.ndarray
@@ -195,6 +199,7 @@ class LocalInput:
     reference_velocity_m_s: np.ndarray
     obstacles: np.ndarray
     relax_xi_v: bool = False
+    neighbour_x0_spread: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

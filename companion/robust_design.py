@@ -91,6 +91,59 @@ class RobustDesign:
         hv = np.abs(self.xi_H_half[:, axis])
         return float(np.min(1.0 / hv[hv > 0]))
 
+    def peer_states(
+        self,
+        x: np.ndarray,
+        age_s: np.ndarray,
+        emergency: np.ndarray,
+        r_e: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbours' states now, from what the link delivered, and how well they are known.
+
+        A peer broadcasts its nominal state (in emergency: its predicted estimate). One that
+        arrives ``m = round(age / Ts)`` periods late (a peer delay, lost messages) was
+        dead-reckoned by constant velocity over its age by whoever received it. Since then:
+
+        * a nominal peer has flown ``m`` inputs of its own plan, each within the plan's input
+          box ``a_nominal``: its nominal state now is exactly in
+          ``A^m x_sent + sum_j A^j B [-a_nom, a_nom]``. The centre is the free response of the
+          belief model (which also carries the lag and buffered commands forward), the box
+          half-width ``sum_{j<m} |A^j B| a_nom`` per state; P_i(t) takes the neighbour's x_0
+          within it (:class:`companion.local_problem_types.LocalInput`).
+        * a peer in emergency flies ``u = -K (x - r_e)`` with the broadcast ``r_e``: it is
+          rolled out with that law, exactly, and stays a point.
+
+        Shapes: ``x`` (k, nx) as received and dead-reckoned, ``age_s`` (k,), ``emergency``
+        (k,) bool, ``r_e`` (k, nx). Returns (states (k, nx), spread (k, nx)); a peer of age 0
+        (less than half a period) is returned as it is with spread 0.
+        """
+        x = np.array(x, dtype=float)
+        k, nx = x.shape
+        spread = np.zeros((k, nx))
+        n = self.n_axes
+        ts = self.model.period_s
+        A, B = self.model.A, self.model.B
+        for a in range(k):
+            m = int(round(float(age_s[a]) / ts))
+            if m <= 0:
+                continue
+            xs = x[a].copy()
+            xs[:n] -= xs[n : 2 * n] * float(age_s[a])  # undo the constant-velocity guess
+            if emergency[a]:
+                for _ in range(m):
+                    xs = A @ xs - B @ (self.K_emergency @ (xs - r_e[a]))
+                x[a] = xs
+                continue
+            w = np.zeros(nx)
+            Aj = np.eye(nx)
+            for _ in range(m):
+                w += np.abs(Aj @ B).sum(axis=1) * self.a_nominal_m_s2
+                xs = A @ xs
+                Aj = A @ Aj
+            x[a] = xs
+            spread[a] = w
+        return x, spread
+
     @property
     def filter_gain(self) -> np.ndarray | None:
         return None if self.filt.passthrough else self.filt.L

@@ -442,6 +442,12 @@ class VehicleScheme:
                 r_e[a, :n] = p.r_e_pos_m[:n]
             elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
                 r_e[a, :n] = p.x[:n]
+        spread = None
+        if self.estimator is not None and any(p.age_s > 0 for p in nbrs):
+            # robust mode: a late peer state is propagated and known within a box (the link)
+            ages = np.array([p.age_s for p in nbrs])
+            em = np.array([bool(p.emergency) for p in nbrs], dtype=bool)
+            x_nb, spread = self.robust.peer_states(x_nb, ages, em, r_e)
         inp = LocalInput(
             x_self=x,
             x_neighbours=x_nb,
@@ -454,6 +460,7 @@ class VehicleScheme:
             reference_m=self._reference(t_s),
             reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
             obstacles=obstacles,
+            neighbour_x0_spread=spread,
         )
         if waypoint_m is not None:
             inp = self._detour(inp, waypoint_m, t_s, nbrs)

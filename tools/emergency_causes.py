@@ -43,6 +43,20 @@ _EVENTS: list[dict] = []
 _SCHEMES: list = []
 
 
+def _subset(inp, keep: list[int]):
+    """``inp`` with only the neighbours ``keep`` (indices)."""
+    sp = inp.neighbour_x0_spread
+    return replace(
+        inp,
+        x_neighbours=inp.x_neighbours[keep],
+        neighbour_emergency=inp.neighbour_emergency[keep],
+        neighbour_r_e=inp.neighbour_r_e[keep],
+        neighbour_ids=tuple(inp.neighbour_ids[b] for b in keep),
+        slot_neighbours_m=inp.slot_neighbours_m[keep],
+        neighbour_x0_spread=None if sp is None else sp[keep],
+    )
+
+
 class DiagScheme(VehicleScheme):
     """VehicleScheme that classifies each emergency entry (module docstring)."""
 
@@ -136,28 +150,13 @@ class DiagScheme(VehicleScheme):
             return {**info, "cause": "peer_link"}
         # one neighbour out at a time
         for a, p in enumerate(nbrs):
-            keep = [b for b in range(len(nbrs)) if b != a]
-            sub = replace(
-                inp,
-                x_neighbours=inp.x_neighbours[keep],
-                neighbour_emergency=inp.neighbour_emergency[keep],
-                neighbour_r_e=inp.neighbour_r_e[keep],
-                neighbour_ids=tuple(inp.neighbour_ids[b] for b in keep),
-                slot_neighbours_m=inp.slot_neighbours_m[keep],
-            )
+            sub = _subset(inp, [b for b in range(len(nbrs)) if b != a])
             if self._solve(sub):
                 tag = "nominal"
                 if p.emergency:
                     tag = "in_emergency"
                 return {**info, "cause": "neighbour", "culprit": int(p.id), "culprit_kind": tag}
-        alone = replace(
-            inp,
-            x_neighbours=inp.x_neighbours[:0],
-            neighbour_emergency=inp.neighbour_emergency[:0],
-            neighbour_r_e=inp.neighbour_r_e[:0],
-            neighbour_ids=(),
-            slot_neighbours_m=inp.slot_neighbours_m[:0],
-        )
+        alone = _subset(inp, [])
         if len(nbrs) and self._solve(alone):
             return {**info, "cause": "neighbours_jointly"}
         if len(inp.obstacles) and self._solve(replace(alone, obstacles=inp.obstacles[:0])):
