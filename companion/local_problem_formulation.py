@@ -500,9 +500,7 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
         # feasibility tolerance, as the rows had)
         v0 = X0[nom, n : 2 * n]
         sv = S0[nom, n : 2 * n]
-        x0_outside = bool(
-            np.any(v0 - sv > hi_b + _FEAS_TOL) or np.any(v0 + sv < lo_b - _FEAS_TOL)
-        )
+        x0_outside = bool(np.any(v0 - sv > hi_b + _FEAS_TOL) or np.any(v0 + sv < lo_b - _FEAS_TOL))
         if spread and not x0_outside:  # a neighbour's free x_0: its velocity inside the box
             vc = st.X[nom, 0, n : 2 * n]
             col_lb[vc] = np.maximum(col_lb[vc], lo_b)

@@ -345,8 +345,9 @@ class VehicleScheme:
     def _into_tube(self, z: np.ndarray, xh: np.ndarray) -> np.ndarray:
         """The nominal state to plan from: ``z`` while the estimate is in its tube, else the
         nearest point of the tube around the estimate that satisfies (16c) (a disturbance
-        beyond its bound; counted in ``tube_resets``; :func:`companion.robust.reanchor_nominal`). The tube bounds the true state; the estimate adds its own error
-        (kappa sigma, larger while the filter is still converging after its start)."""
+        beyond its bound; counted in ``tube_resets``; :func:`companion.robust.reanchor_nominal`).
+        The tube bounds the true state; the estimate adds its own error (kappa sigma, larger
+        while the filter is still converging after its start)."""
         tb = self.robust.tube
         est = self.robust.kappa * np.maximum(self.estimator.sigma, self.robust.filt.error_sigma)
         bound = np.concatenate([[tb.e_pos_m, tb.e_vel_m_s], tb.e_extra]) + est + 1e-6

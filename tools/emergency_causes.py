@@ -97,7 +97,9 @@ class DiagScheme(VehicleScheme):
             "t_s": round(t_s, 2),
             "id": self.id,
             "reason": res.reason.value,
-            "since_exit_s": None if self._last_exit_t is None else round(t_s - self._last_exit_t, 2),
+            "since_exit_s": None
+            if self._last_exit_t is None
+            else round(t_s - self._last_exit_t, 2),
             "recovery": res.recovery,
             "tube_reset_now": reset_now,
         }
@@ -263,10 +265,12 @@ def main(argv=None) -> int:
             causes[c] += 1
     vm = sum(r["vehicle_minutes"] for r in ok)
     ev = sum(r["emergency_events"] for r in ok)
-    print(f"{len(ok)} runs flown ({len(recs) - len(ok)} refused/failed), {ev} emergency events, "
-          f"{ev / vm if vm else 0:.2f} per vehicle-minute, completion "
-          f"{sum(r['ttf'] is not None for r in ok) / max(len(ok), 1):.0%}, "
-          f"collisions {sum(r['collisions'] for r in ok)}")
+    print(
+        f"{len(ok)} runs flown ({len(recs) - len(ok)} refused/failed), {ev} emergency events, "
+        f"{ev / vm if vm else 0:.2f} per vehicle-minute, completion "
+        f"{sum(r['ttf'] is not None for r in ok) / max(len(ok), 1):.0%}, "
+        f"collisions {sum(r['collisions'] for r in ok)}"
+    )
     for c, m in causes.most_common():
         print(f"  {c:28s} {m}")
     resets = sum(r["tube_resets"] for r in ok)
