@@ -49,6 +49,7 @@ from companion.local_problem import (
     SolveStatus,
 )
 from companion.recovery import DeadlockRecovery, Directive, RecoverySettings
+from companion.robust import reanchor_nominal
 from companion.robust_design import RobustDesign, design_robust_cached
 from companion.sets import SetsDesign, design_sets
 
@@ -343,9 +344,10 @@ class VehicleScheme:
 
     def _into_tube(self, z: np.ndarray, xh: np.ndarray) -> np.ndarray:
         """The nominal state to plan from: ``z`` while the estimate is in its tube, else the
-        nearest point of the tube around the estimate (a disturbance beyond its bound; counted
-        in ``tube_resets``). The tube bounds the true state; the estimate adds its own error
-        (kappa sigma, larger while the filter is still converging after its start)."""
+        nearest point of the tube around the estimate that satisfies (16c) (a disturbance
+        beyond its bound; counted in ``tube_resets``; :func:`companion.robust.reanchor_nominal`).
+        The tube bounds the true state; the estimate adds its own error (kappa sigma, larger
+        while the filter is still converging after its start)."""
         tb = self.robust.tube
         est = self.robust.kappa * np.maximum(self.estimator.sigma, self.robust.filt.error_sigma)
         bound = np.concatenate([[tb.e_pos_m, tb.e_vel_m_s], tb.e_extra]) + est + 1e-6
@@ -354,7 +356,8 @@ class VehicleScheme:
         if np.all(np.abs(d) <= B):
             return z
         self.tube_resets += 1
-        return xh + np.clip(d, -B, B)
+        # the nearest point of the band that is also an admissible start of P_i(t) (16c)
+        return reanchor_nominal(z, xh, B, self.params.xi_v_H, self.n_axes)[0]
 
     def _ancillary(self, e: np.ndarray) -> np.ndarray:
         """Tube feedback ``K_t (x_hat - z)`` per axis, (n_axes,)."""
@@ -440,6 +443,12 @@ class VehicleScheme:
                 r_e[a, :n] = p.r_e_pos_m[:n]
             elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
                 r_e[a, :n] = p.x[:n]
+        spread = None
+        if self.estimator is not None and any(p.age_s > 0 for p in nbrs):
+            # robust mode: a late peer state is propagated and known within a box (the link)
+            ages = np.array([p.age_s for p in nbrs])
+            em = np.array([bool(p.emergency) for p in nbrs], dtype=bool)
+            x_nb, spread = self.robust.peer_states(x_nb, ages, em, r_e)
         inp = LocalInput(
             x_self=x,
             x_neighbours=x_nb,
@@ -452,6 +461,7 @@ class VehicleScheme:
             reference_m=self._reference(t_s),
             reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
             obstacles=obstacles,
+            neighbour_x0_spread=spread,
         )
         if waypoint_m is not None:
             inp = self._detour(inp, waypoint_m, t_s, nbrs)
