@@ -215,6 +215,7 @@ class DeadlockRecovery:
         # roundabout episode (see _roundabout_step): centre at its start, start time, radius
         self._round: tuple[np.ndarray, float, float] | None = None
         self._round_out = False  # the own vehicle has left the roundabout
+        self._released: set[int] = set()  # members of the episode out of the dead-lock
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -575,6 +576,7 @@ class DeadlockRecovery:
         self._turn, self._turn_start = 0, t_s
         self._turn_hist.clear()
         self._hold_pos = None
+        self._released = set()
         self._round = self._roundabout_of(members, pos, t_s)
         self._round_out = False
         if self._round is not None:
@@ -691,6 +693,7 @@ class DeadlockRecovery:
     def _end_episode(self, t_s: float) -> None:
         self._round = None
         self._order = ()
+        self._released = set()
         self._hold_pos = None
         self._cooldown_until = t_s + self.cfg.cooldown_s
         self._hist.clear()  # stuck-ness must be shown anew over a full window
@@ -702,8 +705,8 @@ class DeadlockRecovery:
             if mover not in pos:
                 self._next_turn(t_s)
                 continue
-            later = self._order[self._turn + 1 :]
-            holding = [pos[v] for v in later if v in pos]
+            later = self._holding(mover, t_s, pos)
+            holding = [pos[v] for v in later]
             err = self.way_length(
                 pos[mover], self.aim(mover, t_s), holding, self._others(mover, later, pos)
             )
@@ -724,6 +727,10 @@ class DeadlockRecovery:
         if rank < self._turn:
             self._hold_pos = None
             return RecoveryDirective(Directive.NORMAL, self.episodes, order)
+        if rank > self._turn and self.own_id not in self._holding(mover, t_s, pos):
+            # released (see _holding): out of the dead-lock, the ordinary rules fly it
+            self._hold_pos = None
+            return RecoveryDirective(Directive.NORMAL, self.episodes, order)
         if rank > self._turn:
             if self._hold_pos is None:  # kept in the formation frame: r(t) + this
                 self._hold_pos = pos[self.own_id] - (self.r0 + self.rv * t_s)
@@ -740,7 +747,7 @@ class DeadlockRecovery:
                 return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
             return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
-        holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
+        holding = self._holding(mover, t_s, pos)
         wp = self.waypoint(
             pos[mover],
             self.aim(mover, t_s),
@@ -750,6 +757,47 @@ class DeadlockRecovery:
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _holding(self, mover: int, t_s: float, pos: Mapping[int, np.ndarray]) -> tuple[int, ...]:
+        """The members after the mover that hold for it: all of them but those released.
+
+        A member is released (for the rest of the episode) when it is not in its slot and
+        its straight way to its aim is free: no enlarged obstacle on it, no other vehicle's
+        hard zone (2 hw) on it or on its aim, and it stays a zone contact ``2 hw + d_safe``
+        away from the mover's straight way to its aim. Such a member is not part of the
+        dead-lock: holding it only adds its wait to the episode (measured, the rows case:
+        a vehicle whose line along the free side of the box was clear a few seconds into the
+        episode held 46 s for three turns ahead of it). Every member evaluates the rule for
+        every member from the same shared data, the holder for itself and the mover for its
+        holders, so a released member is a nominal neighbour of the mover, not a box."""
+        later = [v for v in self._order[self._turn + 1 :] if v in pos]
+        for v in later:
+            if v not in self._released and self._free_way(v, mover, t_s, pos):
+                self._released.add(v)
+        return tuple(v for v in later if v not in self._released)
+
+    def _free_way(self, v: int, mover: int, t_s: float, pos: Mapping[int, np.ndarray]) -> bool:
+        """Whether ``v``'s straight way to its aim is free (see :meth:`_holding`)."""
+        if mover not in pos:
+            return False
+        p, g = pos[v], self.aim(v, t_s)
+        p2, g2 = np.asarray(p[:2], float), np.asarray(g[:2], float)
+        if np.linalg.norm(g2 - p2) <= self.cfg.in_slot_m or self._obstacle_in_way(p, g):
+            return False
+        hard = 2 * self.hw - _OBSTACLE_INSIDE_TOL_M
+        for u, q in pos.items():
+            q2 = np.asarray(q[:2], float)
+            if u != v and segment_hits_box(p2, g2, q2 - hard, q2 + hard):
+                return False
+        reach = 2 * self.hw + self.d_safe
+        m2 = np.asarray(pos[mover][:2], float)
+        ma = np.asarray(self.aim(mover, t_s)[:2], float)
+        k = max(1, int(np.ceil(np.linalg.norm(ma - m2))))
+        for s in np.linspace(0.0, 1.0, k + 1):
+            q2 = m2 + s * (ma - m2)
+            if segment_hits_box(p2, g2, q2 - reach, q2 + reach):
+                return False
+        return True
 
     def _pushing(
         self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]

@@ -78,11 +78,36 @@ def test_tangled_or_non_crossing_clusters_go_one_after_the_other():
     slots = {1: [20.0, 0.0], 2: [0.0, 20.0], 3: [-20.0, 0.0]}
     kinds = {v: feed(make(v, slots), tangled, 3.0).kind for v in tangled}
     assert sorted(k.value for k in kinds.values()) == ["hold", "hold", "move"]
-    # well apart, but every slot on its own side: no crossing, no roundabout
+    # well apart, but every slot on its own side: no crossing, no roundabout; one moves, and
+    # the others, whose straight ways out are free, are released instead of holding
     pos = {v: np.array(p) for v, p in CROSS.items()}
     away = {v: [3 * a, 3 * b] for v, (a, b) in CROSS.items()}
     kinds = {v: feed(make(v, away), pos, 3.0).kind for v in pos}
-    assert sorted(k.value for k in kinds.values()) == ["hold", "hold", "hold", "move"]
+    assert sorted(k.value for k in kinds.values()) == ["move", "normal", "normal", "normal"]
+
+
+def test_holder_with_a_free_straight_way_is_released():
+    """A member after the mover whose straight way to its slot is free (no obstacle, no zone
+    on it, clear of the mover's way) is not dead-locked: it is released, and the mover does
+    not count it as a holder (docs/LIVENESS.md, rule 8). A member whose way crosses another's
+    zone, or the mover's way, still holds."""
+    # 1 and 2 swap through each other (tangled zones, 3 m apart: one after the other); 3 and
+    # 4 flank them, each with its slot straight out on a free line
+    pos = {
+        1: np.array([0.0, -1.5]),
+        2: np.array([0.0, 1.5]),
+        3: np.array([8.0, 0.0]),
+        4: np.array([-8.0, 0.0]),
+    }
+    slots = {1: [0.0, 12.0], 2: [0.0, -12.0], 3: [18.0, 0.0], 4: [-18.0, 0.0]}
+    d = {v: feed(make(v, slots), pos, 3.0) for v in pos}
+    assert d[3].order[:2] == (3, 4)  # outermost first
+    assert d[3].kind is Directive.MOVE
+    assert d[4].kind is Directive.NORMAL and d[4].episode == 1, d[4]  # held before
+    assert 4 not in d[3].holders  # a nominal neighbour of the mover, not a box
+    for v in (1, 2):  # their ways cross each other's zone
+        assert d[v].kind is Directive.HOLD, (v, d[v])
+        assert v in d[3].holders
 
 
 def test_moving_slot_inside_an_obstacle_is_aimed_where_it_comes_out():

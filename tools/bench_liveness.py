@@ -215,6 +215,21 @@ def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
     }
 
 
+def use_terminal_set(on: bool = True) -> None:
+    """Fly every later run with ``LocalProblemParams.terminal_set = on`` (the braking terminal
+    set of companion/local_problem_terminal.py) whatever the default, for the on / off
+    comparison of BENCHMARKS.md."""
+    import companion.scheme as scheme
+
+    base = getattr(scheme.local_params, "__wrapped__", scheme.local_params)
+
+    def local_params(*args, **kwargs):
+        return replace(base(*args, **kwargs), terminal_set=on)
+
+    local_params.__wrapped__ = base
+    scheme.local_params = local_params
+
+
 def _pct(xs, q):
     return None if not xs else round(float(np.percentile(xs, q)), 1)
 
@@ -296,7 +311,14 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
     ap.add_argument("--vehicles", type=int, default=6, choices=sorted(SEEDS))
     ap.add_argument("--runs", default="0:12", help="range a:b of run indices")
     ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument(
+        "--terminal-set",
+        action="store_true",
+        help="fly P_i(t) with the braking terminal set (LocalProblemParams.terminal_set)",
+    )
     args = ap.parse_args(argv)
+    if args.terminal_set:
+        use_terminal_set()
     a, b = (int(x) for x in args.runs.split(":"))
     for k in range(a, b):
         print(json.dumps(fly(args.vehicles, k, args.seed)), flush=True)
