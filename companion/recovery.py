@@ -660,7 +660,22 @@ class DeadlockRecovery:
         k = len(members)
         r_min = (reach + self.cfg.clearance_m) / (2.0 * np.sin(np.pi / k))
         r = max(r_min, float(np.mean(np.linalg.norm(P - c, axis=1))))
+        if self._ring_blocked(c, r):
+            return None  # an obstacle on the circle: circulating members would stop at it
         return c, t_s, r
+
+    def _ring_blocked(self, c: np.ndarray, r: float) -> bool:
+        """Whether an enlarged obstacle reaches into the square round the roundabout's circle
+        with a zone to spare (``c +- (r + 2 hw)``): the circulation argument of
+        docs/LIVENESS.md (members keep their angular order and spacing) assumes a free ring
+        (measured, 6-vehicle run 9: a member aimed along a circle through a box waited at its
+        face for the 40 s of the roundabout, 40 m behind its slot at the end)."""
+        grow = r + 2 * self.hw
+        lo, hi = c - grow, c + grow
+        m = self.obs_margin
+        return any(
+            np.all(ob[1][:2] + m > lo) and np.all(ob[0][:2] - m < hi) for ob in self.obstacles
+        )
 
     def _roundabout_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
         """Every member circulates round the centre in the same sense (counter-clockwise
@@ -674,16 +689,18 @@ class DeadlockRecovery:
         own = self.own_id
         p = np.asarray(pos[own][:2], float)
         goal = self.aim(own, t_s)
+        c = c0 + self.rv[:2] * (t_s - t0)
         if not self._round_out:
             others = [pos[m][:2] for m in self._order if m != own and m in pos]
             hw2 = 2 * self.hw
             free = not any(segment_hits_box(p, goal[:2], q - hw2, q + hw2) for q in others)
-            if free:
+            # a moving formation carries the ring over an obstacle: leave it then (the
+            # ordinary rules, with the detours round obstacles, take over)
+            if free or (np.any(self.rv != 0.0) and self._ring_blocked(c, r)):
                 self._round_out = True
         if self._round_out or t_s - t0 > 2.0 * self.cfg.turn_timeout_s:
             self._end_episode(t_s)
             return _NORMAL
-        c = c0 + self.rv[:2] * (t_s - t0)
         d = p - c
         ang = float(np.arctan2(d[1], d[0])) - _ROUND_STEP_RAD  # NED: minus = counter-clockwise
         wp = np.array(goal, dtype=float)

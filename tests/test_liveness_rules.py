@@ -72,6 +72,20 @@ def test_roundabout_member_leaves_when_its_straight_way_is_free():
     assert d.kind is Directive.NORMAL and rec.order == ()
 
 
+def test_no_roundabout_round_an_obstacle():
+    """A crossing whose circle (with a zone to spare) reaches an enlarged obstacle goes one
+    after the other: circulating members would stop at the box (6-vehicle run 9: one waited
+    at a face for the roundabout's 40 s, 40 m behind its slot)."""
+    pos = {v: np.array(p) for v, p in CROSS.items()}
+    box = [[[8.0, -1.0], [9.0, 1.0]]]  # beside the ring of radius 6 round the centre
+    kinds = {v: feed(make(v, CROSS_SLOTS, obstacles=box), pos, 3.0) for v in CROSS}
+    assert any(d.kind is Directive.HOLD for d in kinds.values()), kinds
+    assert sum(d.kind is Directive.MOVE for d in kinds.values()) == 1, kinds
+    # without the box: the roundabout (everybody moves)
+    kinds = {v: feed(make(v, CROSS_SLOTS), pos, 3.0) for v in CROSS}
+    assert all(d.kind is Directive.MOVE for d in kinds.values()), kinds
+
+
 def test_tangled_or_non_crossing_clusters_go_one_after_the_other():
     # zones overlap (3 m apart with hw = 2): no room to circulate
     tangled = {1: np.array([-1.0, 0.0]), 2: np.array([0.0, -5.0]), 3: np.array([2.0, 0.0])}
