@@ -313,12 +313,14 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument(
         "--terminal-set",
-        action="store_true",
-        help="fly P_i(t) with the braking terminal set (LocalProblemParams.terminal_set)",
+        choices=("on", "off"),
+        default=None,
+        help="fly P_i(t) with / without the braking terminal set whatever the default "
+        "(LocalProblemParams.terminal_set, docs/LIVENESS.md section 4)",
     )
     args = ap.parse_args(argv)
-    if args.terminal_set:
-        use_terminal_set()
+    if args.terminal_set is not None:
+        use_terminal_set(args.terminal_set == "on")
     a, b = (int(x) for x in args.runs.split(":"))
     for k in range(a, b):
         print(json.dumps(fly(args.vehicles, k, args.seed)), flush=True)
