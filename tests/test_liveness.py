@@ -162,6 +162,8 @@ def test_paper_preset_with_vehicle_2_starting_0_3_m_west():
 
 @pytest.mark.slow
 def test_formation_change_round_an_obstacle_between_the_rows():
-    # before: never by 80 s (8-12 emergency events on the way)
+    # before: never by 80 s (8-12 emergency events on the way). Third round, on its machine:
+    # d5afe70 never by 80 s with the terminal set off, 93.4 s with it on (a member held 46 s
+    # with its way clear); with rule 8 of docs/LIVENESS.md and the terminal set on: 75.4 s
     run, tf = fly(rows_round_obstacle())
     assert tf is not None, "never in formation"
