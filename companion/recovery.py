@@ -51,7 +51,12 @@ makes it work while the formation moves:
 * **Roundabout.** A stuck cluster of three or more with disjoint zones whose straight ways
   all pass near its centroid (a crossing) circulates round the centroid, every member at
   once, counter-clockwise seen from above; each leaves when its straight way is free of the
-  others' zones (:meth:`DeadlockRecovery._roundabout_step`).
+  others' zones (:meth:`DeadlockRecovery._roundabout_step`). No roundabout whose ring reaches
+  an obstacle (:meth:`DeadlockRecovery._ring_blocked`).
+* **Releases.** A member after the mover whose straight way to its aim is free (no obstacle,
+  no zone, clear of the mover's way) does not hold (:meth:`DeadlockRecovery._holding`).
+* The way round (blockers, visibility graph, next corner) is in
+  :mod:`companion.recovery_ways`.
 
 The scheme solves P_i(t) without formation keeping while a waypoint re-aims it
 (``VehicleScheme._cache_for``). docs/LIVENESS.md has the measured causes and the whole
