@@ -51,7 +51,12 @@ makes it work while the formation moves:
 * **Roundabout.** A stuck cluster of three or more with disjoint zones whose straight ways
   all pass near its centroid (a crossing) circulates round the centroid, every member at
   once, counter-clockwise seen from above; each leaves when its straight way is free of the
-  others' zones (:meth:`DeadlockRecovery._roundabout_step`).
+  others' zones (:meth:`DeadlockRecovery._roundabout_step`). No roundabout whose ring reaches
+  an obstacle (:meth:`DeadlockRecovery._ring_blocked`).
+* **Releases.** A member after the mover whose straight way to its aim is free (no obstacle,
+  no zone, clear of the mover's way) does not hold (:meth:`DeadlockRecovery._holding`).
+* The way round (blockers, visibility graph, next corner) is in
+  :mod:`companion.recovery_ways`.
 
 The scheme solves P_i(t) without formation keeping while a waypoint re-aims it
 (``VehicleScheme._cache_for``). docs/LIVENESS.md has the measured causes and the whole
@@ -99,6 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.graph import segment_hits_box
+from companion.recovery_ways import _OBSTACLE_INSIDE_TOL_M, WayPlanner
 
 __all__ = ["Directive", "RecoveryDirective", "DeadlockRecovery", "RecoverySettings"]
 
@@ -127,11 +133,6 @@ class RecoveryDirective:
 
 
 _NORMAL = RecoveryDirective(Directive.NORMAL)
-# a mover this far inside an obstacle's margin is really in it (the margin is left out of its
-# detour); less is the rounding of P_i(t)'s own obstacle rows
-_OBSTACLE_INSIDE_TOL_M = 0.25
-# right-hand rule: a way round on the left counts this much longer (see waypoint)
-_LEFT_PENALTY = 0.15
 # a peer this much beyond zone contact (2 hw + d_safe, infinity norm) counts as pushed along
 _PUSH_GAP_M = 1.0
 # a moving slot inside an obstacle is aimed at where it comes out, this far ahead at most [s]
@@ -155,7 +156,7 @@ class RecoverySettings:
     clearance_m: float = 0.5
 
 
-class DeadlockRecovery:
+class DeadlockRecovery(WayPlanner):
     """Per-vehicle dead-lock monitor and recovery state machine.
 
     Parameters
@@ -215,6 +216,7 @@ class DeadlockRecovery:
         # roundabout episode (see _roundabout_step): centre at its start, start time, radius
         self._round: tuple[np.ndarray, float, float] | None = None
         self._round_out = False  # the own vehicle has left the roundabout
+        self._released: set[int] = set()  # members of the episode out of the dead-lock
 
     # ------------------------------------------------------------------------------ helpers
 
@@ -319,198 +321,6 @@ class DeadlockRecovery:
             sorted(members, key=lambda m: (-round(float(np.linalg.norm(pos[m] - c)), 6), m))
         )
 
-    def _blockers(
-        self,
-        p2: np.ndarray,
-        holders: list[np.ndarray],
-        others: list[tuple[np.ndarray, bool]] = (),
-        g2: np.ndarray | None = None,
-    ) -> list[tuple]:
-        """Horizontal boxes the mover must go around: holders' zones (2 hw + d_safe), the zones
-        of the other peers near it (``others``: (position, exempt) pairs, see :meth:`_others`;
-        they need not hold to be in the way; a vehicle behind another in a column must go
-        round it, not push it) and the enlarged obstacles.
-        A zone the mover is already in shrinks to the hard 2 hw, or is left out if the mover is
-        inside that too (an overlapping start: P_i(t) pushes it out). An obstacle's margin is
-        only left out when the mover is well inside it: P_i(t) keeps the mover out of it up to
-        rounding, so a mover pressed against it is outside."""
-
-        def inside(q, lo, hi):
-            return bool(np.all(q > lo) and np.all(q < hi))
-
-        boxes = []
-        for h in holders:
-            for grow in (2 * self.hw + self.d_safe, 2 * self.hw):
-                lo, hi = h[:2] - grow, h[:2] + grow
-                if not inside(p2, lo, hi):
-                    boxes.append((lo, hi))
-                    break
-        for h, exempt in others:  # nominal peers: their hard zone, unless that covers the
-            # own goal (the vehicle waits next to it)
-            lo, hi = h[:2] - 2 * self.hw, h[:2] + 2 * self.hw
-            if inside(p2, lo, hi) or (exempt and g2 is not None and inside(g2, lo, hi)):
-                continue
-            boxes.append((lo, hi))
-        tol = _OBSTACLE_INSIDE_TOL_M
-        for ob in self.obstacles:
-            lo, hi = ob[0][:2] - self.obs_margin, ob[1][:2] + self.obs_margin
-            if not inside(p2, lo + tol, hi - tol):
-                boxes.append((lo, hi))
-        return boxes
-
-    def _reachable_goal(self, g2: np.ndarray, boxes: list[tuple]) -> np.ndarray | None:
-        """The goal, or, if a blocker covers it, the nearest point just outside the blockers."""
-
-        def blocked(q):
-            return any(np.all(q > lo) and np.all(q < hi) for lo, hi in boxes)
-
-        if not blocked(g2):
-            return g2
-        c = self.cfg.clearance_m
-        cands = []
-        for lo, hi in boxes:
-            if np.all(g2 > lo) and np.all(g2 < hi):
-                for ax in range(2):
-                    for edge, sgn in ((lo[ax], -1.0), (hi[ax], 1.0)):
-                        q = g2.copy()
-                        q[ax] = edge + sgn * c
-                        if not blocked(q):
-                            cands.append(q)
-        if not cands:
-            return None
-        return min(cands, key=lambda q: (float(np.linalg.norm(q - g2)), tuple(q)))
-
-    def _ways(
-        self,
-        p: np.ndarray,
-        goal: np.ndarray,
-        holders: list[np.ndarray],
-        others: list[tuple[np.ndarray, bool]] = (),
-    ):
-        """Shortest ways to the (reachable) goal around the blockers, by Dijkstra from the goal
-        over a visibility graph of the box corners (outset by the clearance).
-
-        Returns ``(nodes, dist, prev, g2, visible)``: node 0 is p, node 1 the reachable goal g2;
-        ``dist[k]`` is the length of the best way from node k to g2, ``prev[k]`` its next node.
-        None if the goal cannot be reached at all (covered, with no free point near it)."""
-        p2 = np.asarray(p[:2], float)
-        boxes = self._blockers(p2, holders, others, np.asarray(goal[:2], float))
-        g2 = self._reachable_goal(np.asarray(goal[:2], float), boxes)
-        if g2 is None:
-            return None
-
-        def visible(a: np.ndarray, b: np.ndarray) -> bool:
-            # a mover pressed against a box (within the rounding of P_i(t)) still sees past it
-            shrink = _OBSTACLE_INSIDE_TOL_M
-            return not any(segment_hits_box(a, b, lo + shrink, hi - shrink) for lo, hi in boxes)
-
-        c = self.cfg.clearance_m
-        nodes = [p2, g2]
-        if not visible(p2, g2):
-            for lo, hi in boxes:
-                for x in (lo[0] - c, hi[0] + c):
-                    for y in (lo[1] - c, hi[1] + c):
-                        q = np.array([x, y])
-                        if not any(np.all(q > bl) and np.all(q < bh) for bl, bh in boxes):
-                            nodes.append(q)
-        m = len(nodes)
-        dist = np.full(m, np.inf)
-        prev = np.full(m, -1)
-        dist[1] = 0.0
-        done = np.zeros(m, bool)
-        for _ in range(m):
-            k = int(np.argmin(np.where(done, np.inf, dist)))
-            if not np.isfinite(dist[k]):
-                break
-            done[k] = True
-            for j in range(m):
-                if not done[j] and visible(nodes[k], nodes[j]):
-                    alt = dist[k] + float(np.linalg.norm(nodes[k] - nodes[j]))
-                    if alt < dist[j] - 1e-9:
-                        dist[j], prev[j] = alt, k
-        return nodes, dist, prev, g2, visible
-
-    def way_length(
-        self,
-        p: np.ndarray,
-        goal: np.ndarray,
-        holders: list[np.ndarray],
-        others: list[tuple[np.ndarray, bool]] = (),
-    ) -> float:
-        """Length of the shortest way p -> goal round the holders and obstacles [m] (to the
-        nearest free point, plus the rest in a straight line, when the goal is covered). This
-        is how a mover's progress is judged: going round a blocker is progress."""
-        ways = self._ways(p, goal, holders, others)
-        straight = float(np.linalg.norm(np.asarray(goal[:2]) - np.asarray(p[:2])))
-        if ways is None or not np.isfinite(ways[1][0]):
-            return straight
-        g2 = ways[3]
-        return float(ways[1][0]) + float(np.linalg.norm(np.asarray(goal[:2]) - g2))
-
-    def waypoint(
-        self,
-        p: np.ndarray,
-        goal: np.ndarray,
-        holders: list[np.ndarray],
-        others: list[tuple[np.ndarray, bool]] = (),
-    ) -> np.ndarray | None:
-        """Next corner of the shortest way p -> goal round the blockers (:meth:`_ways`), or None
-        if the way is straight.
-
-        Right-hand rule: a way whose first corner is on the left of the line p -> goal counts
-        ``_LEFT_PENALTY`` longer. Two vehicles that meet head-on both pass on their right, on
-        opposite sides of each other, instead of choosing the same side by symmetry; a
-        vehicle behind another passes it on the right. The previous corner is kept while it
-        stays visible and its way is within 10 % of the best, so that the mover does not
-        hesitate between two equally short ways round. A goal covered by a blocker's zone is
-        replaced by the nearest point outside it (the mover waits there)."""
-        n = p.shape[0]
-        ways = self._ways(p, goal, holders, others)
-        if ways is None or not np.isfinite(ways[1][0]):
-            self._wp = None
-            return None  # boxed in: aim straight, P_i(t) and the turn timeout handle it
-        nodes, dist, prev, g2, visible = ways
-        p2 = nodes[0]
-        d_goal = np.asarray(goal[:2], float) - p2
-
-        def cost(k: int) -> float:
-            c = float(np.linalg.norm(nodes[k] - p2)) + float(dist[k])
-            q = nodes[k] - p2
-            if k != 1 and d_goal[0] * q[1] - d_goal[1] * q[0] < 0:  # left of the way (NED)
-                c *= 1.0 + _LEFT_PENALTY
-            return c
-
-        def passed(k: int) -> bool:
-            # a corner whose next node is already in sight: going there straight is shorter
-            # (the left penalty alone would pick a corner behind the vehicle; the aim moves on
-            # with the formation, so the mover settles beyond a corner, never on it)
-            nxt = int(prev[k])
-            return k != 1 and nxt >= 0 and visible(p2, nodes[nxt])
-
-        cands = [
-            k
-            for k in range(1, len(nodes))
-            if np.isfinite(dist[k]) and visible(p2, nodes[k]) and not passed(k)
-        ]
-        best = int(prev[0])
-        if cands:
-            best = min(cands, key=lambda k: (cost(k), k))
-        if self._wp is not None and visible(p2, self._wp):
-            k = int(np.argmin([np.linalg.norm(q - self._wp) for q in nodes]))
-            if np.linalg.norm(nodes[k] - self._wp) < 1e-6 and k in cands:
-                far = np.linalg.norm(p2 - self._wp) > self.cfg.clearance_m
-                if far and cost(k) <= 1.1 * cost(best):
-                    best = k
-        if best == 1 and np.allclose(g2, goal[:2]):
-            self._wp = None
-            return None
-        self._wp = None if best == 1 else nodes[best].copy()
-        wp = np.array(goal, dtype=float)
-        wp[:2] = nodes[best]
-        if n > 2:
-            wp[2:] = p[2:]
-        return wp
-
     @property
     def order(self) -> tuple[int, ...]:
         """Order of the running episode (empty when none runs)."""
@@ -575,6 +385,7 @@ class DeadlockRecovery:
         self._turn, self._turn_start = 0, t_s
         self._turn_hist.clear()
         self._hold_pos = None
+        self._released = set()
         self._round = self._roundabout_of(members, pos, t_s)
         self._round_out = False
         if self._round is not None:
@@ -658,7 +469,22 @@ class DeadlockRecovery:
         k = len(members)
         r_min = (reach + self.cfg.clearance_m) / (2.0 * np.sin(np.pi / k))
         r = max(r_min, float(np.mean(np.linalg.norm(P - c, axis=1))))
+        if self._ring_blocked(c, r):
+            return None  # an obstacle on the circle: circulating members would stop at it
         return c, t_s, r
+
+    def _ring_blocked(self, c: np.ndarray, r: float) -> bool:
+        """Whether an enlarged obstacle reaches into the square round the roundabout's circle
+        with a zone to spare (``c +- (r + 2 hw)``): the circulation argument of
+        docs/LIVENESS.md (members keep their angular order and spacing) assumes a free ring
+        (measured, 6-vehicle run 9: a member aimed along a circle through a box waited at its
+        face for the 40 s of the roundabout, 40 m behind its slot at the end)."""
+        grow = r + 2 * self.hw
+        lo, hi = c - grow, c + grow
+        m = self.obs_margin
+        return any(
+            np.all(ob[1][:2] + m > lo) and np.all(ob[0][:2] - m < hi) for ob in self.obstacles
+        )
 
     def _roundabout_step(self, t_s: float, pos: Mapping[int, np.ndarray]) -> RecoveryDirective:
         """Every member circulates round the centre in the same sense (counter-clockwise
@@ -672,16 +498,18 @@ class DeadlockRecovery:
         own = self.own_id
         p = np.asarray(pos[own][:2], float)
         goal = self.aim(own, t_s)
+        c = c0 + self.rv[:2] * (t_s - t0)
         if not self._round_out:
             others = [pos[m][:2] for m in self._order if m != own and m in pos]
             hw2 = 2 * self.hw
             free = not any(segment_hits_box(p, goal[:2], q - hw2, q + hw2) for q in others)
-            if free:
+            # a moving formation carries the ring over an obstacle: leave it then (the
+            # ordinary rules, with the detours round obstacles, take over)
+            if free or (np.any(self.rv != 0.0) and self._ring_blocked(c, r)):
                 self._round_out = True
         if self._round_out or t_s - t0 > 2.0 * self.cfg.turn_timeout_s:
             self._end_episode(t_s)
             return _NORMAL
-        c = c0 + self.rv[:2] * (t_s - t0)
         d = p - c
         ang = float(np.arctan2(d[1], d[0])) - _ROUND_STEP_RAD  # NED: minus = counter-clockwise
         wp = np.array(goal, dtype=float)
@@ -691,6 +519,7 @@ class DeadlockRecovery:
     def _end_episode(self, t_s: float) -> None:
         self._round = None
         self._order = ()
+        self._released = set()
         self._hold_pos = None
         self._cooldown_until = t_s + self.cfg.cooldown_s
         self._hist.clear()  # stuck-ness must be shown anew over a full window
@@ -702,8 +531,8 @@ class DeadlockRecovery:
             if mover not in pos:
                 self._next_turn(t_s)
                 continue
-            later = self._order[self._turn + 1 :]
-            holding = [pos[v] for v in later if v in pos]
+            later = self._holding(mover, t_s, pos)
+            holding = [pos[v] for v in later]
             err = self.way_length(
                 pos[mover], self.aim(mover, t_s), holding, self._others(mover, later, pos)
             )
@@ -724,6 +553,10 @@ class DeadlockRecovery:
         if rank < self._turn:
             self._hold_pos = None
             return RecoveryDirective(Directive.NORMAL, self.episodes, order)
+        if rank > self._turn and self.own_id not in self._holding(mover, t_s, pos):
+            # released (see _holding): out of the dead-lock, the ordinary rules fly it
+            self._hold_pos = None
+            return RecoveryDirective(Directive.NORMAL, self.episodes, order)
         if rank > self._turn:
             if self._hold_pos is None:  # kept in the formation frame: r(t) + this
                 self._hold_pos = pos[self.own_id] - (self.r0 + self.rv * t_s)
@@ -740,7 +573,7 @@ class DeadlockRecovery:
                 return RecoveryDirective(Directive.HOLD, self.episodes, order, waypoint_m=here)
             return RecoveryDirective(Directive.HOLD, self.episodes, order, hold_pos_m=here)
         self._hold_pos = None
-        holding = tuple(v for v in order[self._turn + 1 :] if v in pos)
+        holding = self._holding(mover, t_s, pos)
         wp = self.waypoint(
             pos[mover],
             self.aim(mover, t_s),
@@ -750,6 +583,47 @@ class DeadlockRecovery:
         return RecoveryDirective(
             Directive.MOVE, self.episodes, order, waypoint_m=wp, holders=holding
         )
+
+    def _holding(self, mover: int, t_s: float, pos: Mapping[int, np.ndarray]) -> tuple[int, ...]:
+        """The members after the mover that hold for it: all of them but those released.
+
+        A member is released (for the rest of the episode) when it is not in its slot and
+        its straight way to its aim is free: no enlarged obstacle on it, no other vehicle's
+        hard zone (2 hw) on it or on its aim, and it stays a zone contact ``2 hw + d_safe``
+        away from the mover's straight way to its aim. Such a member is not part of the
+        dead-lock: holding it only adds its wait to the episode (measured, the rows case:
+        a vehicle whose line along the free side of the box was clear a few seconds into the
+        episode held 46 s for three turns ahead of it). Every member evaluates the rule for
+        every member from the same shared data, the holder for itself and the mover for its
+        holders, so a released member is a nominal neighbour of the mover, not a box."""
+        later = [v for v in self._order[self._turn + 1 :] if v in pos]
+        for v in later:
+            if v not in self._released and self._free_way(v, mover, t_s, pos):
+                self._released.add(v)
+        return tuple(v for v in later if v not in self._released)
+
+    def _free_way(self, v: int, mover: int, t_s: float, pos: Mapping[int, np.ndarray]) -> bool:
+        """Whether ``v``'s straight way to its aim is free (see :meth:`_holding`)."""
+        if mover not in pos:
+            return False
+        p, g = pos[v], self.aim(v, t_s)
+        p2, g2 = np.asarray(p[:2], float), np.asarray(g[:2], float)
+        if np.linalg.norm(g2 - p2) <= self.cfg.in_slot_m or self._obstacle_in_way(p, g):
+            return False
+        hard = 2 * self.hw - _OBSTACLE_INSIDE_TOL_M
+        for u, q in pos.items():
+            q2 = np.asarray(q[:2], float)
+            if u != v and segment_hits_box(p2, g2, q2 - hard, q2 + hard):
+                return False
+        reach = 2 * self.hw + self.d_safe
+        m2 = np.asarray(pos[mover][:2], float)
+        ma = np.asarray(self.aim(mover, t_s)[:2], float)
+        k = max(1, int(np.ceil(np.linalg.norm(ma - m2))))
+        for s in np.linspace(0.0, 1.0, k + 1):
+            q2 = m2 + s * (ma - m2)
+            if segment_hits_box(p2, g2, q2 - reach, q2 + reach):
+                return False
+        return True
 
     def _pushing(
         self, p: np.ndarray, goal: np.ndarray, others: list[tuple[np.ndarray, bool]]
