@@ -87,7 +87,8 @@ class PlantConfig:
     belief model of delay, lag and drag gets wrong, as a bound on the acceleration);
     ``nav_velocity_error_m_s`` / ``nav_velocity_error_tau_s`` the std and correlation time of
     the velocity error of the stack's own state estimate, which its loops regulate (PX4's EKF2
-    on SIH, :mod:`companion.plant`)."""
+    on SIH, :mod:`companion.plant`); ``nav_position_error_m`` / ``nav_position_error_tau_s``
+    its smooth position error (not in the belief: the companion regulates the estimate)."""
 
     preset: str = "ideal"
     delay_s: float = 0.0
@@ -102,6 +103,8 @@ class PlantConfig:
     model_error_m_s2: float = 0.0
     nav_velocity_error_m_s: float = 0.0
     nav_velocity_error_tau_s: float = 0.0
+    nav_position_error_m: float = 0.0
+    nav_position_error_tau_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -675,6 +678,8 @@ _PLANT_KEYS = {  # [plant] key -> (PlantConfig field, is a length, upper bound)
     "model_error": ("model_error_m_s2", True, 1e3),
     "nav_velocity_error": ("nav_velocity_error_m_s", True, 1e3),
     "nav_velocity_error_tau_s": ("nav_velocity_error_tau_s", False, 1e4),
+    "nav_position_error": ("nav_position_error_m", True, 1e3),
+    "nav_position_error_tau_s": ("nav_position_error_tau_s", False, 1e4),
 }
 
 

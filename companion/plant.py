@@ -48,8 +48,14 @@ unclipped draw). So per axis
   ``nav_velocity_error_tau_s`` (:meth:`Plant.nav_error`, each draw clipped). The plant's state
   *is* the estimate (what LOCAL_POSITION_NED says and the stack's loops regulate), so each
   change of ``e`` moves the state's velocity: a velocity loop pulls the estimate back (and the
-  truth away), an open-loop acceleration leaves the offset. Over a period ``T`` the velocity
-  moves by ``nav_velocity_error_m_s * sqrt(1 - exp(-2 T / tau))`` (std) on its own;
+  truth away), an open-loop acceleration leaves the offset. The vehicle moves at the true
+  velocity, ``v - e``, and the estimate's position with it (the filter keeps it near the
+  truth), so the state's position integrates ``v - e``: the reported position drifts from the
+  reported velocity's integral, as EKF2's does. Over a period ``T`` the velocity
+  moves by ``nav_velocity_error_m_s * sqrt(1 - exp(-2 T / tau))`` (std) on its own. The
+  estimate's position is off by a second, smooth error (``nav_position_error_m``, a critically
+  damped second-order Gauss-Markov process of time constant ``nav_position_error_tau_s``,
+  autocorrelation ``(1 + t / tau) exp(-t / tau)``), whose changes move the state's position;
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -102,6 +108,9 @@ class PlantParams:
     nav_velocity_error_m_s, nav_velocity_error_tau_s : std [m/s] and correlation time [s] of the
         horizontal velocity error of the stack's state estimate, which its loops regulate and
         its LOCAL_POSITION_NED reports (module docstring); 0 = none.
+    nav_position_error_m, nav_position_error_tau_s : std [m] and time constant [s] of the
+        estimate's horizontal position error, a critically damped second-order Gauss-Markov
+        process (smooth: it moves the reported position a little per step, not in white jumps).
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -128,6 +137,8 @@ class PlantParams:
     wind_tau_s: float = 0.0
     nav_velocity_error_m_s: float = 0.0
     nav_velocity_error_tau_s: float = 0.0
+    nav_position_error_m: float = 0.0
+    nav_position_error_tau_s: float = 0.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -151,6 +162,8 @@ class PlantParams:
             "wind_tau_s",
             "nav_velocity_error_m_s",
             "nav_velocity_error_tau_s",
+            "nav_position_error_m",
+            "nav_position_error_tau_s",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -231,6 +244,11 @@ PRESETS: dict[str, PlantParams] = {
         # (docs/plants.md): 0.15 m/s over 5 s moves 0.042 m/s per 0.2 s
         nav_velocity_error_m_s=0.15,
         nav_velocity_error_tau_s=5.0,
+        # and its position is off by 0.09-0.24 m RMS, correlated 0.87-0.93 / 0.62-0.8 /
+        # -0.1-0.3 after 1 / 2 / 5 s, moving 0.015-0.02 m per 0.2 s: a critically damped
+        # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
+        nav_position_error_m=0.17,
+        nav_position_error_tau_s=2.0,
     ),
 }
 # the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
@@ -348,6 +366,8 @@ class Plant:
         self.a = np.zeros_like(self.p)
         self.wind = np.zeros_like(self.p)
         self.nav_v_err = np.zeros((self.p.shape[0], min(2, self.p.shape[1])))
+        self.nav_p_err = np.zeros((self.p.shape[0], min(2, self.p.shape[1]), 2))
+        self._nav_pos_cache: dict = {}
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
         self._horiz = min(2, self.n_axes)
@@ -401,7 +421,7 @@ class Plant:
         )
         self.wind = np.clip(w, -c, c)
 
-    def nav_error(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
+    def _nav_velocity(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
         """Advance the estimate's velocity error over ``dt_s`` (exact first order, state clipped
         at ``bound_sigma`` std) and move the horizontal velocity of ``rows`` (bool (nv,), default
         all) by its change (module docstring). Rows not given keep their error."""
@@ -415,10 +435,57 @@ class Plant:
         new = k * e + math.sqrt(1 - k * k) * std * rng.standard_normal(e.shape)
         c = P.bound_sigma * std
         new = np.clip(new, -c, c)
-        if rows is not None:
-            new = np.where(np.asarray(rows, dtype=bool)[:, None], new, e)
+        air = np.ones(e.shape[0], dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
+        new = np.where(air[:, None], new, e)
         self.v[:, :h] += new - e
+        # the state's velocity is the estimate's; the vehicle (and with it the estimate's
+        # position, which the filter keeps near the truth) moves at the true velocity, the
+        # estimate's minus its error: over the coming dt the state's position integrates
+        # v - e, not v (the plant integrates v)
+        self.p[:, :h] -= np.where(air[:, None], new, 0.0) * dt_s
         self.nav_v_err = new
+
+    def _nav_pos_step(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact one-step transition and noise covariance of the position error's state
+        ``(e, e')``, unit-variance scaled (cached per ``dt_s``)."""
+        key = round(dt_s, 9)
+        hit = self._nav_pos_cache.get(key)
+        if hit is None:
+            w = 1.0 / self.params.nav_position_error_tau_s
+            F = np.array([[0.0, 1.0], [-w * w, -2.0 * w]])
+            q2 = 4.0 * w**3  # e stationary with unit variance
+            # Van Loan: the discrete noise covariance of dx = F x dt + sqrt(q2) dW on e'
+            M = np.zeros((4, 4))
+            M[:2, :2] = -F
+            M[:2, 2:] = np.array([[0.0, 0.0], [0.0, q2]])
+            M[2:, 2:] = F.T
+            E = expm(M * dt_s)
+            Phi = E[2:, 2:].T
+            Q = Phi @ E[:2, 2:]
+            hit = (Phi, np.linalg.cholesky(0.5 * (Q + Q.T) + 1e-15 * np.eye(2)))
+            self._nav_pos_cache[key] = hit
+        return hit
+
+    def nav_error(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
+        """Advance the estimate's velocity and position errors over ``dt_s`` and move the
+        horizontal state of ``rows`` (bool (nv,), default all) by their changes (module
+        docstring). Rows not given keep their errors."""
+        self._nav_velocity(rng, dt_s, rows)
+        P = self.params
+        std, tau = P.nav_position_error_m, P.nav_position_error_tau_s
+        if std <= 0 or tau <= 0 or dt_s <= 0:
+            return
+        Phi, C = self._nav_pos_step(dt_s)
+        x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
+        z = rng.standard_normal(x.shape)
+        new = x @ Phi.T + z @ C.T
+        c = P.bound_sigma
+        new[..., 0] = np.clip(new[..., 0], -c, c)
+        if rows is not None:
+            new = np.where(np.asarray(rows, dtype=bool)[:, None, None], new, x)
+        h = x.shape[1]
+        self.p[:, :h] += std * (new[..., 0] - x[..., 0])
+        self.nav_p_err = new
 
     def measure(
         self, rng: np.random.Generator, rows: np.ndarray | list[int] | int | None = None
