@@ -48,10 +48,7 @@ unclipped draw). So per axis
   ``nav_velocity_error_tau_s`` (:meth:`Plant.nav_error`, each draw clipped). The plant's state
   *is* the estimate (what LOCAL_POSITION_NED says and the stack's loops regulate), so each
   change of ``e`` moves the state's velocity: a velocity loop pulls the estimate back (and the
-  truth away), an open-loop acceleration leaves the offset. The vehicle moves at the true
-  velocity, ``v - e``, and the estimate's position with it (the filter keeps it near the
-  truth), so the state's position integrates ``v - e``: the reported position drifts from the
-  reported velocity's integral, as EKF2's does. Over a period ``T`` the velocity
+  truth away), an open-loop acceleration leaves the offset. Over a period ``T`` the velocity
   moves by ``nav_velocity_error_m_s * sqrt(1 - exp(-2 T / tau))`` (std) on its own. The
   estimate's position is off by a second, smooth error (``nav_position_error_m``, a critically
   damped second-order Gauss-Markov process of time constant ``nav_position_error_tau_s``,
@@ -438,11 +435,6 @@ class Plant:
         air = np.ones(e.shape[0], dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
         new = np.where(air[:, None], new, e)
         self.v[:, :h] += new - e
-        # the state's velocity is the estimate's; the vehicle (and with it the estimate's
-        # position, which the filter keeps near the truth) moves at the true velocity, the
-        # estimate's minus its error: over the coming dt the state's position integrates
-        # v - e, not v (the plant integrates v)
-        self.p[:, :h] -= np.where(air[:, None], new, 0.0) * dt_s
         self.nav_v_err = new
 
     def _nav_pos_step(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -352,22 +352,3 @@ def test_nav_position_error_is_smooth_with_its_stated_correlation():
             assert ac == pytest.approx((1 + lag / tau) * math.exp(-lag / tau), abs=0.08)
         s = int(round(0.2 / dt))  # smooth: it moves little per 0.2 s (white noise would move
         assert np.diff(e[::s], axis=0).std() < 0.2 * std  # sqrt(2) std)
-
-
-def test_the_estimates_position_follows_the_true_velocity_not_its_own():
-    """The vehicle moves at the true velocity, the estimate's minus its error: held at a
-    constant estimated velocity by a velocity loop, the estimate's position drifts from the
-    integral of that velocity by the integral of the error (PX4 EKF2 in SIH flights)."""
-    p = PRESETS["px4-sih-velff"].with_(nav_position_error_m=0.0)
-    nv, dt = 200, 0.02
-    plant = Plant(p, np.zeros((nv, 2)), np.zeros((nv, 2)), dt)
-    rng = np.random.default_rng(6)
-    drift = np.zeros((nv, 2))
-    for _ in range(1500):  # 30 s at velocity zero
-        plant.nav_error(rng, dt)
-        drift -= plant.nav_v_err * dt
-        plant.step(np.zeros((nv, 2)), np.zeros((nv, 2)))
-    # the loop keeps the estimated velocity near zero, yet the position wandered by the error
-    assert np.abs(plant.v).mean() < 0.5 * p.nav_velocity_error_m_s
-    assert np.std(plant.p) > 0.3  # the error integrates (0.15 m/s over 5 s correlation)
-    assert np.corrcoef(plant.p.ravel(), drift.ravel())[0, 1] > 0.9
