@@ -31,21 +31,13 @@ EKF_TIMEOUT_S=${EKF_TIMEOUT_S:-180}
 BIN="$ARDUPILOT_DIR/build/sitl/bin/arducopter"
 DEFAULTS="$ARDUPILOT_DIR/Tools/autotest/default_params/copter.parm"
 
-log() { echo "[start_ardupilot $(date -u +%H:%M:%S)] $*"; }
-die() { log "error: $*"; stop_all; exit 1; }
-
-pids=()
+STACK=ardupilot
+# shellcheck source=tools/real_sitl/supervise.sh
+. "$REPO/tools/real_sitl/supervise.sh"
 probe=
 stop_all() {
-	local p
 	[ -n "$probe" ] && kill -TERM "$probe" 2>/dev/null
-	for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null; done
-	for p in "${pids[@]}"; do
-		for _ in $(seq 50); do kill -0 "$p" 2>/dev/null || break; sleep 0.1; done
-		kill -KILL "$p" 2>/dev/null
-		wait "$p" 2>/dev/null
-	done
-	pids=()
+	stop_instances
 }
 trap 'log "terminated: stopping ${#pids[@]} instance(s)"; stop_all; exit 0' TERM INT HUP
 trap 'stop_all' EXIT
@@ -107,14 +99,5 @@ done
 touch "$RUN_DIR/ready"
 log "all $N instances stream their position: $RUN_DIR/ready"
 
-# supervise until terminated; an instance that exits is reported, the others keep flying
-while [ "${#pids[@]}" -gt 0 ]; do
-	wait -n "${pids[@]}" 2>/dev/null
-	for i in "${!pids[@]}"; do
-		if ! kill -0 "${pids[$i]}" 2>/dev/null; then
-			log "instance $i exited (see $RUN_DIR/ardupilot_$i/out.log)"
-			unset "pids[$i]"
-		fi
-	done
-done
-log "every instance exited"
+# supervise until terminated
+supervise

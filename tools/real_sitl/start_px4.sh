@@ -25,20 +25,10 @@ PYTHON=${PYTHON:-python3}
 READY_TIMEOUT_S=${READY_TIMEOUT_S:-240}
 PX4="$PX4_BUILD/bin/px4"
 
-log() { echo "[start_px4 $(date -u +%H:%M:%S)] $*"; }
-die() { log "error: $*"; stop_all; exit 1; }
-
-pids=()
-stop_all() {
-	local p
-	for p in "${pids[@]}"; do kill -TERM "$p" 2>/dev/null; done
-	for p in "${pids[@]}"; do
-		for _ in $(seq 50); do kill -0 "$p" 2>/dev/null || break; sleep 0.1; done
-		kill -KILL "$p" 2>/dev/null
-		wait "$p" 2>/dev/null
-	done
-	pids=()
-}
+STACK=px4
+# shellcheck source=tools/real_sitl/supervise.sh
+. "$REPO/tools/real_sitl/supervise.sh"
+stop_all() { stop_instances; }
 trap 'log "terminated: stopping ${#pids[@]} instance(s)"; stop_all; exit 0' TERM INT HUP
 trap 'stop_all' EXIT
 
@@ -113,14 +103,5 @@ done
 touch "$RUN_DIR/ready"
 log "all $N instances ready: $RUN_DIR/ready"
 
-# 3. supervise until terminated; an instance that exits is reported, the others keep flying
-while [ "${#pids[@]}" -gt 0 ]; do
-	wait -n "${pids[@]}" 2>/dev/null
-	for i in "${!pids[@]}"; do
-		if ! kill -0 "${pids[$i]}" 2>/dev/null; then
-			log "instance $i exited (see $RUN_DIR/px4_$i/out.log)"
-			unset "pids[$i]"
-		fi
-	done
-done
-log "every instance exited"
+# 3. supervise until terminated
+supervise
