@@ -221,6 +221,9 @@ class RhcConfig:
     xi_v_plan_margin: float = 0.0  # planned speeds inside (1 - margin) Xi_v (local_problem.py)
     # a neighbour's predicted box may reach this far into an obstacle margin (rounded peer data)
     neighbour_obstacle_tolerance_m: float = 0.01
+    # P_i(t) with the braking terminal set next to obstacles (recursive feasibility,
+    # companion/local_problem_terminal.py, docs/LIVENESS.md section 4)
+    terminal_set: bool = True
 
 
 @dataclass(frozen=True)
@@ -523,6 +526,7 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         deadlock_window_s=r.number("deadlock_window_s", 4.0, positive=True),
         deadlock_progress_m=r.number("deadlock_progress", 0.3 / L, positive=True) * L,
         deadlock_turn_timeout_s=r.number("deadlock_turn_timeout_s", 20.0, positive=True),
+        terminal_set=r.boolean("terminal_set", True),
         xi_v_plan_margin=r.number("xi_v_plan_margin", 0.0, nonneg=True, at_most=0.5),
         neighbour_obstacle_tolerance_m=r.number(
             "neighbour_obstacle_tolerance", 0.01 / L, nonneg=True, at_most=1.0 / L

@@ -113,10 +113,6 @@ class StepResult:
     recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
 
 
-# P_i(t) of the paper's design is solved with the braking terminal set (docs/LIVENESS.md, 4)
-TERMINAL_SET = True
-
-
 def local_params(
     scenario: Scenario,
     design: SetsDesign,
@@ -179,10 +175,10 @@ def local_params(
         K_emergency=design.controller.K,
         xi_v_plan_margin=rhc.xi_v_plan_margin,
         neighbour_obstacle_tolerance_m=min(rhc.neighbour_obstacle_tolerance_m, obstacle_margin),
-        # the braking terminal set X_f next to obstacles (companion/local_problem_terminal.py):
-        # recursive feasibility against the boxes; on in flight since the third liveness
-        # round (docs/LIVENESS.md, section 4). The robust design has no terminal set.
-        terminal_set=TERMINAL_SET,
+        # the braking terminal set X_f next to obstacles (companion/local_problem_terminal.py,
+        # [rhc] terminal_set, on by default since the third liveness round: docs/LIVENESS.md,
+        # section 4). The robust design has no terminal set.
+        terminal_set=rhc.terminal_set,
         **common,
     )
 

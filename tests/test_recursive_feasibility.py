@@ -115,3 +115,22 @@ def test_terminal_set_fits_the_paper_preset():
         D = max(0.0, float(np.max(td.slope * w + td.icpt)))
         steps = sum(k * a * T * T - a * T * T / 2 for k in range(1, i + 1))
         assert D == pytest.approx(steps, abs=1e-12)
+
+
+def test_the_scenario_switches_the_terminal_set():
+    """``[rhc] terminal_set`` (default true) is what P_i(t) of the scheme is built with."""
+    import copy
+    import tomllib
+
+    from companion.config import DEFAULT_CONFIG, parse_scenario
+    from companion.scheme import local_params
+    from companion.sets import design_sets
+
+    d = tomllib.loads(DEFAULT_CONFIG.read_text())
+    d["rhc"].pop("terminal_set", None)
+    on = parse_scenario(copy.deepcopy(d), "x.toml")
+    d["rhc"]["terminal_set"] = False
+    off = parse_scenario(d, "x.toml")
+    assert on.rhc.terminal_set and not off.rhc.terminal_set
+    assert local_params(on, design_sets(on)).terminal_set
+    assert not local_params(off, design_sets(off)).terminal_set

@@ -188,10 +188,14 @@ def lower_bound_axis_s(s, design=None) -> float:
     return worst
 
 
-def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
+def fly(n_vehicles: int, k: int, seed: int | None = None, terminal_set: bool | None = None) -> dict:
+    """Run ``k`` flown in-process; ``terminal_set`` overrides the scenario's ``[rhc]
+    terminal_set`` (the on / off comparison of BENCHMARKS.md)."""
     from companion.team import run_team, summarize
 
     s = scenario(n_vehicles, k, seed)
+    if terminal_set is not None:
+        s = replace(s, rhc=replace(s.rhc, terminal_set=terminal_set))
     t0 = time.perf_counter()
     run = run_team(s, duration_s=DURATION_S)
     summ = summarize(run)
@@ -213,21 +217,6 @@ def fly(n_vehicles: int, k: int, seed: int | None = None) -> dict:
         "min_separation_m": round(summ["min_separation_m"], 2),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-
-
-def use_terminal_set(on: bool = True) -> None:
-    """Fly every later run with ``LocalProblemParams.terminal_set = on`` (the braking terminal
-    set of companion/local_problem_terminal.py) whatever the default, for the on / off
-    comparison of BENCHMARKS.md."""
-    import companion.scheme as scheme
-
-    base = getattr(scheme.local_params, "__wrapped__", scheme.local_params)
-
-    def local_params(*args, **kwargs):
-        return replace(base(*args, **kwargs), terminal_set=on)
-
-    local_params.__wrapped__ = base
-    scheme.local_params = local_params
 
 
 def _pct(xs, q):
@@ -316,14 +305,13 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
         choices=("on", "off"),
         default=None,
         help="fly P_i(t) with / without the braking terminal set whatever the default "
-        "(LocalProblemParams.terminal_set, docs/LIVENESS.md section 4)",
+        "([rhc] terminal_set, docs/LIVENESS.md section 4)",
     )
     args = ap.parse_args(argv)
-    if args.terminal_set is not None:
-        use_terminal_set(args.terminal_set == "on")
+    terminal_set = None if args.terminal_set is None else args.terminal_set == "on"
     a, b = (int(x) for x in args.runs.split(":"))
     for k in range(a, b):
-        print(json.dumps(fly(args.vehicles, k, args.seed)), flush=True)
+        print(json.dumps(fly(args.vehicles, k, args.seed, terminal_set)), flush=True)
     return 0
 
 
