@@ -411,12 +411,17 @@ class Plant:
         if P.wind_tau_s <= 0:
             self.wind = self._clipped_normal(rng, P.wind_gust_m_s2, self.p.shape)
             return
-        k = math.exp(-dt_s / P.wind_tau_s)
-        c = P.bound_sigma * P.wind_gust_m_s2
-        w = k * self.wind + math.sqrt(1 - k * k) * P.wind_gust_m_s2 * rng.standard_normal(
-            self.p.shape
-        )
-        self.wind = np.clip(w, -c, c)
+        self.wind = self._ou_step(rng, self.wind, P.wind_gust_m_s2, P.wind_tau_s, dt_s)
+
+    def _ou_step(
+        self, rng: np.random.Generator, x: np.ndarray, std: float, tau: float, dt_s: float
+    ) -> np.ndarray:
+        """Exact ``dt_s`` step of an Ornstein-Uhlenbeck state ``x`` of stationary ``std`` and
+        correlation time ``tau``, clipped at ``bound_sigma`` std."""
+        k = math.exp(-dt_s / tau)
+        new = k * x + math.sqrt(1 - k * k) * std * rng.standard_normal(x.shape)
+        c = self.params.bound_sigma * std
+        return np.clip(new, -c, c)
 
     def _nav_velocity(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
         """Advance the estimate's velocity error over ``dt_s`` (exact first order, state clipped
@@ -426,15 +431,11 @@ class Plant:
         std, tau = P.nav_velocity_error_m_s, P.nav_velocity_error_tau_s
         if std <= 0 or tau <= 0 or dt_s <= 0:
             return
-        h = min(2, self.v.shape[1])
-        k = math.exp(-dt_s / tau)
         e = self.nav_v_err
-        new = k * e + math.sqrt(1 - k * k) * std * rng.standard_normal(e.shape)
-        c = P.bound_sigma * std
-        new = np.clip(new, -c, c)
-        air = np.ones(e.shape[0], dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
-        new = np.where(air[:, None], new, e)
-        self.v[:, :h] += new - e
+        new = self._ou_step(rng, e, std, tau, dt_s)
+        if rows is not None:
+            new = np.where(np.asarray(rows, dtype=bool)[:, None], new, e)
+        self.v[:, : e.shape[1]] += new - e
         self.nav_v_err = new
 
     def _nav_pos_step(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm, solve_discrete_are
+from scipy.optimize import linprog
 
 from companion.sets import _LP, SetComputationError, _normalize, _prune
 
@@ -765,8 +766,6 @@ def reanchor_nominal(
     n = int(n_axes)
     if H.size == 0 or np.all(np.abs(H @ clipped[n:]) <= 1.0):
         return clipped, True
-    from scipy.optimize import linprog
-
     nx = z.size
     w = 1.0 / np.maximum(band, 1e-9)
     # variables [z' (nx), t (nx)]: t >= |z' - z|

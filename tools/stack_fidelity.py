@@ -73,7 +73,7 @@ class _Gcs:
 
 
 def _world(flavour: str, plant: str | None):
-    from companion.plant import PRESETS
+    from companion.plant import preset
     from sitl.world import FLAVOUR_PLANT, World
 
     scenario = load_scenario(DEFAULT_CONFIG)
@@ -85,8 +85,8 @@ def _world(flavour: str, plant: str | None):
         # the stack's estimate error is random (the log holds the real flight's own draw of
         # it): a step replay compares the deterministic response; the estimate error is held
         # against team flights (docs/plants.md, tests/test_plant.py)
-        params = PRESETS[plant or FLAVOUR_PLANT[flavour]]
-        kw["plant"] = params.with_(nav_velocity_error_m_s=0.0, nav_position_error_m=0.0)
+        name = plant or FLAVOUR_PLANT[flavour]
+        kw["plant"] = preset(name, nav_velocity_error_m_s=0.0, nav_position_error_m=0.0)
     return World(scenario, flavour, base_port=free_port_range(1, stride), n_vehicles=1, **kw)
 
 
