@@ -239,6 +239,12 @@ class CompanionRuntime(RuntimeLinks, RuntimeStartup, RuntimeStatus):
                     lost_since = now
                     self._set_phase(Phase.LINK_LOST, f"no autopilot heartbeat for {hb_age:.1f} s")
                 self._send_brake()  # harmless if nobody listens
+                gave_up = self._link_lost_gave_up(now, lost_since, hb_age)
+                if gave_up is not None:
+                    self.stats.exit_reason = gave_up
+                    self.keeper.disable()
+                    log.error("vehicle %d: %s", self.id, gave_up)
+                    return ExitCode.AUTOPILOT_LOST
                 next_t = now + ts
                 continue
             if self.phase is Phase.LINK_LOST:
@@ -369,6 +375,28 @@ class CompanionRuntime(RuntimeLinks, RuntimeStartup, RuntimeStatus):
             self.stats.steps += 1
             k_last = k
             next_t = base + (k + 1) * ts
+
+    def _link_lost_gave_up(self, now: float, lost_since: float | None, hb_age: float) -> str | None:
+        """Why the companion stops waiting for a silent autopilot, or None to keep braking.
+
+        It waits (sending the brake, in case only the autopilot's side of the link is down) as
+        long as the run would have lasted: until t0 + ``duration_s`` when the loss interrupted
+        the flight, or ``startup_timeout_s`` when it came before. Without a duration a flying
+        companion waits until it is stopped (SIGINT/SIGTERM), as it would have flown."""
+        o = self.o
+        if self._resume_phase is Phase.FLYING and self.t0 is not None:
+            if o.duration_s is not None and now >= self.t0 + o.duration_s - 1e-9:
+                return (
+                    f"the {o.duration_s:g} s flight ended with the autopilot link lost "
+                    f"(no heartbeat for {hb_age:.1f} s): stopped"
+                )
+            return None
+        if lost_since is not None and now - lost_since >= o.startup_timeout_s:
+            return (
+                f"autopilot link lost before the flight (no heartbeat for {hb_age:.1f} s, "
+                f"waited {o.startup_timeout_s:g} s): stopped"
+            )
+        return None
 
     def _peers_at(self, t_s: float) -> bool:
         """Every peer that is not stale has sent its state for ``t_s`` (this step's)."""

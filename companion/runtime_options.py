@@ -25,7 +25,7 @@ class ExitCode(enum.IntEnum):
     BAD_ARGS = 2
     CHECK_FAILED = 3
     LEFT_CONTROL_MODE = 4  # the autopilot (pilot, failsafe) left OFFBOARD/GUIDED: we stopped
-    AUTOPILOT_LOST = 5  # heartbeat lost and not back in control mode: we stopped
+    AUTOPILOT_LOST = 5  # heartbeat lost, and not back in control mode or not back in time
     STARTUP_FAILED = 6
 
 
@@ -75,7 +75,10 @@ class RuntimeOptions:
     startup_timeout_s : float
         Bound on heartbeat / state / take-off waits [clock s].
     heartbeat_lost_s : float
-        Autopilot silence after which the link counts as lost [clock s].
+        Autopilot silence after which the link counts as lost [clock s]. The companion then
+        brakes and waits for the autopilot: until t0 + ``duration_s`` when the loss came in
+        flight (without a duration, until it is stopped), ``startup_timeout_s`` when it came
+        before; then it exits with AUTOPILOT_LOST.
     max_state_age_s : float
         Own state older than this is not used (BAD_STATE step).
     state_lpn_hz : float

@@ -89,6 +89,7 @@ class Team:
         loss: float = 0.0,
         delay_s: float = 0.0,
         run_up_s: float = 2.0,
+        startup_timeout_s: float | None = None,
     ) -> None:
         from sitl.world import World
         from tools.radio import RadioHub
@@ -133,6 +134,8 @@ class Team:
             ]  # fmt: skip
             if duration_s is not None:
                 cmd += ["--duration", str(duration_s)]
+            if startup_timeout_s is not None:
+                cmd += ["--startup-timeout", str(startup_timeout_s)]
             if key is not None:
                 cmd += ["--key", str(key)]
             self.procs[vid] = subprocess.Popen(
@@ -340,6 +343,50 @@ def test_autopilot_silent_then_back_holds_and_never_reuses_a_plan(team_factory):
         and t_back <= r.timestamp_s < first_accel.timestamp_s
     ]
     assert lpn_after
+
+
+def test_autopilot_that_never_comes_back_ends_the_run_at_its_duration(team_factory):
+    """A dead autopilot mid-flight: the companion brakes while it waits and gives up when the
+    flight's duration is over (exit AUTOPILOT_LOST, the reason in its status), not never."""
+    from companion.runtime_options import ExitCode
+
+    duration = 6.0
+    team = team_factory([1], duration_s=duration)
+    t0 = team.start()
+    time.sleep(1.0)
+    team.world.freeze(1, True)  # never back
+    team.wait(lambda: team.status(1).get("phase") == "link_lost", 10, "link_lost")
+    codes = team.join(40)
+    assert codes[1] == ExitCode.AUTOPILOT_LOST, team.outputs
+    reason = team.status(1).get("exit_reason", "")
+    assert "link lost" in reason and f"{duration:g} s flight ended" in reason, reason
+    assert team.now_team() >= t0 + duration  # it waited the flight out first
+
+
+def test_autopilot_lost_before_the_flight_gives_up_after_the_startup_timeout(team_factory):
+    """Silent during staging (no t0 yet): the companion brakes and waits --startup-timeout for
+    the autopilot, then exits AUTOPILOT_LOST with the reason in its status."""
+    from companion.runtime_options import ExitCode
+
+    team = team_factory([1], startup_timeout_s=6.0)
+    team.wait(lambda: team.status(1).get("ready"), 40, "ready")  # staging: no start file
+    team.world.freeze(1, True)
+    team.wait(lambda: team.status(1).get("phase") == "link_lost", 10, "link_lost")
+    codes = team.join(40)
+    assert codes[1] == ExitCode.AUTOPILOT_LOST, team.outputs
+    reason = team.status(1).get("exit_reason", "")
+    assert "before the flight" in reason and "waited 6 s" in reason, reason
+
+
+def test_startup_timeout_must_be_positive_seconds():
+    for bad in ("0", "-1", "nan", "soon"):
+        r = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "companion", CONFIG, "--vehicle", "1",
+             "--startup-timeout", bad],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert r.returncode == 2 and "--startup-timeout" in r.stderr, (bad, r.stderr)
+        assert "expected seconds > 0" in r.stderr
 
 
 def _inject_datagrams(port: int, key_bad: bytes, origin, count: int = 20) -> dict[str, int]:

@@ -43,6 +43,16 @@ def _early_status(path: str, vehicle: int) -> None:
         pass  # the runtime writes it again (and reports a bad path) soon
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text!r}")
+    return v
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation companion", description=__doc__.split("\n\n")[0])
     p.add_argument("config", help="scenario TOML")
@@ -60,6 +70,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--start-file", default=None, help="JSON {t0_s} written by the launcher")
     p.add_argument("--status", default=None, help="JSON status file")
     p.add_argument("--run-up", type=float, default=5.0, help="run-up before t0 [s]")
+    p.add_argument(
+        "--startup-timeout",
+        type=_positive_seconds,
+        default=60.0,
+        help="bound on each start-up wait (heartbeat, state, take-off) and on waiting for a "
+        "silent autopilot before the flight [s]",
+    )
     p.add_argument(
         "--setpoint",
         choices=("auto", "accel", "velaccel"),
@@ -179,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
                 start_file=args.start_file,
                 status_path=args.status,
                 timesync_hz=args.timesync_hz,
+                startup_timeout_s=args.startup_timeout,
             ),
             autopilot_url=ap_url,
             peers_url=args.peers or default_peers_url(index),
