@@ -85,10 +85,13 @@ class PlantConfig:
     period); ``position_noise_m``, ``velocity_noise_m_s`` standard deviations of the
     autopilot's state noise; ``model_error_m_s2`` the preset's identified residual (what a
     belief model of delay, lag and drag gets wrong, as a bound on the acceleration);
-    ``nav_velocity_error_m_s`` / ``nav_velocity_error_tau_s`` the std and correlation time of
-    the velocity error of the stack's own state estimate, which its loops regulate (PX4's EKF2
-    on SIH, :mod:`companion.plant`); ``nav_position_error_m`` / ``nav_position_error_tau_s``
-    its smooth position error (not in the belief: the companion regulates the estimate)."""
+    ``nav_velocity_error_m_s`` / ``nav_velocity_error_east_m_s`` / ``nav_velocity_error_tau_s``
+    the north and east std and the time constant of the velocity error of the stack's own
+    state estimate, which its loops regulate (PX4's EKF2 on SIH, :mod:`companion.plant`; the
+    key ``nav_velocity_error`` sets both axes unless ``nav_velocity_error_east`` is given);
+    ``nav_position_error_m`` / ``nav_position_error_tau_s`` its smooth position error (not in
+    the belief: the companion regulates the estimate); ``nav_error_shared`` the fraction of
+    both errors' variance common to every vehicle."""
 
     preset: str = "ideal"
     delay_s: float = 0.0
@@ -102,9 +105,11 @@ class PlantConfig:
     velocity_noise_m_s: float = 0.0
     model_error_m_s2: float = 0.0
     nav_velocity_error_m_s: float = 0.0
+    nav_velocity_error_east_m_s: float = 0.0
     nav_velocity_error_tau_s: float = 0.0
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
+    nav_error_shared: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -123,8 +128,9 @@ class BeliefConfig:
     position_noise_m: float = 0.0
     velocity_noise_m_s: float = 0.0
     model_error_m_s2: float = 0.0
-    # the stack's estimate error (PlantConfig); the tightening takes what it moves the velocity
-    # in one period as a white acceleration on top of model_error (robust_design)
+    # the stack's estimate error (PlantConfig; from the plant, the larger of its two axes); the
+    # tightening takes what it moves the velocity in one period as a white acceleration on top
+    # of model_error (robust_design)
     nav_velocity_error_m_s: float = 0.0
     nav_velocity_error_tau_s: float = 0.0
     kappa_sigma: float = 3.0
@@ -681,9 +687,11 @@ _PLANT_KEYS = {  # [plant] key -> (PlantConfig field, is a length, upper bound)
     "velocity_noise": ("velocity_noise_m_s", True, 1e3),
     "model_error": ("model_error_m_s2", True, 1e3),
     "nav_velocity_error": ("nav_velocity_error_m_s", True, 1e3),
+    "nav_velocity_error_east": ("nav_velocity_error_east_m_s", True, 1e3),
     "nav_velocity_error_tau_s": ("nav_velocity_error_tau_s", False, 1e4),
     "nav_position_error": ("nav_position_error_m", True, 1e3),
     "nav_position_error_tau_s": ("nav_position_error_tau_s", False, 1e4),
+    "nav_error_shared": ("nav_error_shared", False, 1.0),
 }
 
 
@@ -704,6 +712,8 @@ def _parse_plant(
         if v is not None:
             given[fname] = v * (L if is_len else 1.0)
     r.finish()
+    if "nav_velocity_error_m_s" in given:  # one value for both axes unless east is given
+        given.setdefault("nav_velocity_error_east_m_s", given["nav_velocity_error_m_s"])
     legacy = {k: v for k, v in legacy_noise.items() if v is not None}
     if legacy_tau is not None:
         legacy["tau_s"] = legacy_tau
@@ -760,6 +770,9 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     fields = [f for f in BeliefConfig.__dataclass_fields__ if f not in ("plant", "kappa_sigma")]
     if name == "same":
         base = {f: getattr(plant, f, 0.0) for f in fields}  # a plant has no feed-forward
+        base["nav_velocity_error_m_s"] = max(
+            plant.nav_velocity_error_m_s, plant.nav_velocity_error_east_m_s
+        )
         ident = IDENTIFIED_BELIEFS.get(plant.preset)
         preset_dyn = presets.get(plant.preset, {})
         if ident and all(getattr(plant, f) == preset_dyn.get(f, 0.0) for f in _DYNAMICS):
@@ -767,6 +780,9 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     elif name in presets:
         p = PlantConfig(preset=name, **presets[name])
         base = {f: getattr(p, f, 0.0) for f in fields}
+        base["nav_velocity_error_m_s"] = max(
+            p.nav_velocity_error_m_s, p.nav_velocity_error_east_m_s
+        )
         base.update(IDENTIFIED_BELIEFS.get(name, {}))
     else:
         raise ConfigError(

@@ -43,16 +43,21 @@ unclipped draw). So per axis
   correlation time ``wind_tau_s`` (0 = white, a new draw at every :meth:`Plant.update_wind`),
   whose *state* is clipped, so ``|w| <= bound_sigma * wind_gust_m_s2`` at all times;
 * navigation error: the stack flies and reports its own state *estimate* (PX4's EKF2 on SIH's
-  noisy IMU and GNSS), which is off the truth by a horizontal velocity error ``e``: an
-  Ornstein-Uhlenbeck process of std ``nav_velocity_error_m_s`` and correlation time
-  ``nav_velocity_error_tau_s`` (:meth:`Plant.nav_error`, each draw clipped). The plant's state
-  *is* the estimate (what LOCAL_POSITION_NED says and the stack's loops regulate), so each
-  change of ``e`` moves the state's velocity: a velocity loop pulls the estimate back (and the
-  truth away), an open-loop acceleration leaves the offset. Over a period ``T`` the velocity
-  moves by ``nav_velocity_error_m_s * sqrt(1 - exp(-2 T / tau))`` (std) on its own. The
-  estimate's position is off by a second, smooth error (``nav_position_error_m``, a critically
-  damped second-order Gauss-Markov process of time constant ``nav_position_error_tau_s``,
-  autocorrelation ``(1 + t / tau) exp(-t / tau)``), whose changes move the state's position;
+  noisy IMU and GNSS), whose horizontal velocity is off the truth by ``e``: a smooth, critically
+  damped second-order Gauss-Markov process (autocorrelation ``(1 + t / tau) exp(-t / tau)``) of
+  std ``nav_velocity_error_m_s`` north and ``nav_velocity_error_east_m_s`` east and time
+  constant ``nav_velocity_error_tau_s`` (:meth:`Plant.nav_error`, its state clipped). The
+  plant's state *is* the estimate (what LOCAL_POSITION_NED says and the stack's loops
+  regulate), so each change of ``e`` moves the state's velocity: a velocity loop pulls the
+  estimate back (and the truth away), an open-loop acceleration leaves the offset. The state's
+  position moves with the *true* velocity ``v - e``: a GNSS-aided estimate's position stays
+  near the truth instead of integrating its own velocity error, so the reported position drifts
+  away from the integral of the reported velocity (by 0.5-0.6 m north and 0.8-1 m east over 5 s
+  on real PX4 SIH, docs/plants.md). The estimate's position is also off by a second smooth
+  error (``nav_position_error_m``, the same kind of process with time constant
+  ``nav_position_error_tau_s``), whose changes move the state's position. A fraction
+  ``nav_error_shared`` of each error's variance is common to every vehicle: SIH seeds its sensor
+  noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise;
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -102,12 +107,14 @@ class PlantParams:
         (thrust model error; NED, negative = climbs) [m/s^2].
     position_noise_m, velocity_noise_m_s : std of the measurement noise, per axis.
     wind_gust_m_s2 : std of the gust acceleration, per axis; wind_tau_s its correlation time [s].
-    nav_velocity_error_m_s, nav_velocity_error_tau_s : std [m/s] and correlation time [s] of the
-        horizontal velocity error of the stack's state estimate, which its loops regulate and
-        its LOCAL_POSITION_NED reports (module docstring); 0 = none.
+    nav_velocity_error_m_s, nav_velocity_error_east_m_s : std [m/s] of the north and east
+        velocity error of the stack's state estimate, which its loops regulate and its
+        LOCAL_POSITION_NED reports (module docstring); 0 = none.
+    nav_velocity_error_tau_s : its time constant [s] (critically damped second order).
     nav_position_error_m, nav_position_error_tau_s : std [m] and time constant [s] of the
         estimate's horizontal position error, a critically damped second-order Gauss-Markov
         process (smooth: it moves the reported position a little per step, not in white jumps).
+    nav_error_shared : fraction in [0, 1] of both errors' variance common to every vehicle.
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -133,9 +140,11 @@ class PlantParams:
     wind_gust_m_s2: float = 0.0
     wind_tau_s: float = 0.0
     nav_velocity_error_m_s: float = 0.0
+    nav_velocity_error_east_m_s: float = 0.0
     nav_velocity_error_tau_s: float = 0.0
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
+    nav_error_shared: float = 0.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -158,9 +167,11 @@ class PlantParams:
             "wind_gust_m_s2",
             "wind_tau_s",
             "nav_velocity_error_m_s",
+            "nav_velocity_error_east_m_s",
             "nav_velocity_error_tau_s",
             "nav_position_error_m",
             "nav_position_error_tau_s",
+            "nav_error_shared",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -169,6 +180,11 @@ class PlantParams:
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and val > 0 and not math.isnan(val)):
                 raise ValueError(f"PlantParams.{name}: expected a number > 0, got {val!r}")
+        if self.nav_error_shared > 1.0:
+            raise ValueError(
+                f"PlantParams.nav_error_shared: expected a fraction in [0, 1], got "
+                f"{self.nav_error_shared!r}"
+            )
         if not math.isfinite(self.climb_bias_m_s2):
             raise ValueError("PlantParams.climb_bias_m_s2: expected a finite number")
         lo, hi = self.alt_hold_error_m
@@ -236,11 +252,18 @@ PRESETS: dict[str, PlantParams] = {
         alt_hold_error_m=(0.2, 0.9),
         climb_bias_m_s2=-0.05,
         # EKF2 on SIH's noisy IMU and GNSS, against SIH's ground truth (HIL_STATE_QUATERNION)
-        # in team flights: the reported velocity is off by 0.10-0.36 m/s RMS, correlated 0.3-0.7
-        # after 2 s, and over a 0.2 s period it moves 0.02 (north) / 0.05 (east) m/s on its own
-        # (docs/plants.md): 0.15 m/s over 5 s moves 0.042 m/s per 0.2 s
-        nav_velocity_error_m_s=0.15,
-        nav_velocity_error_tau_s=5.0,
+        # in team flights (docs/plants.md, "PX4's state estimate"): the reported velocity is
+        # off by 0.10-0.17 m/s RMS north and 0.27-0.37 east (SIH's accelerometer noise is 0.5
+        # m/s^2 on the body x axis, 1.7 on y; the vehicles hold yaw 0), correlated 0.8-0.9 /
+        # 0.5-0.75 / 0.2-0.55 after 1 / 2 / 3 s, smooth; the reported position drifts from the
+        # integral of the reported velocity by 0.11-0.14 / 0.20-0.23 m in 1 s and 0.42-0.61 /
+        # 0.82-0.95 m in 5 s (north / east). A critically damped process of 0.13 / 0.22 m/s and
+        # 1.5 s, 60 % shared between vehicles (SIH's fixed noise seed), gives 0.12-0.15 /
+        # 0.18-0.27 m and 0.44-0.63 / 0.65-1.16 m with the position error below
+        nav_velocity_error_m_s=0.13,
+        nav_velocity_error_east_m_s=0.22,
+        nav_velocity_error_tau_s=1.5,
+        nav_error_shared=0.6,
         # and its position is off by 0.09-0.24 m RMS, correlated 0.87-0.93 / 0.62-0.8 /
         # -0.1-0.3 after 1 / 2 / 5 s, moving 0.015-0.02 m per 0.2 s: a critically damped
         # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
@@ -362,9 +385,11 @@ class Plant:
         self.v = np.array(v0, dtype=float).reshape(self.nv, self.n_axes)
         self.a = np.zeros_like(self.p)
         self.wind = np.zeros_like(self.p)
-        self.nav_v_err = np.zeros((self.p.shape[0], min(2, self.p.shape[1])))
-        self.nav_p_err = np.zeros((self.p.shape[0], min(2, self.p.shape[1]), 2))
-        self._nav_pos_cache: dict = {}
+        h = min(2, self.p.shape[1])
+        self.nav_v_err = np.zeros((self.p.shape[0], h))  # [m/s], north / east
+        self.nav_v_state = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
+        self.nav_p_err = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
+        self._nav_cache: dict = {}
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
         self._horiz = min(2, self.n_axes)
@@ -423,28 +448,13 @@ class Plant:
         c = self.params.bound_sigma * std
         return np.clip(new, -c, c)
 
-    def _nav_velocity(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
-        """Advance the estimate's velocity error over ``dt_s`` (exact first order, state clipped
-        at ``bound_sigma`` std) and move the horizontal velocity of ``rows`` (bool (nv,), default
-        all) by its change (module docstring). Rows not given keep their error."""
-        P = self.params
-        std, tau = P.nav_velocity_error_m_s, P.nav_velocity_error_tau_s
-        if std <= 0 or tau <= 0 or dt_s <= 0:
-            return
-        e = self.nav_v_err
-        new = self._ou_step(rng, e, std, tau, dt_s)
-        if rows is not None:
-            new = np.where(np.asarray(rows, dtype=bool)[:, None], new, e)
-        self.v[:, : e.shape[1]] += new - e
-        self.nav_v_err = new
-
-    def _nav_pos_step(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """Exact one-step transition and noise covariance of the position error's state
-        ``(e, e')``, unit-variance scaled (cached per ``dt_s``)."""
-        key = round(dt_s, 9)
-        hit = self._nav_pos_cache.get(key)
+    def _gm2_step(self, dt_s: float, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Exact one-step transition and noise Cholesky factor of a unit-variance critically
+        damped second-order Gauss-Markov state ``(e, e')`` of time constant ``tau_s`` (cached)."""
+        key = (round(dt_s, 9), tau_s)
+        hit = self._nav_cache.get(key)
         if hit is None:
-            w = 1.0 / self.params.nav_position_error_tau_s
+            w = 1.0 / tau_s
             F = np.array([[0.0, 1.0], [-w * w, -2.0 * w]])
             q2 = 4.0 * w**3  # e stationary with unit variance
             # Van Loan: the discrete noise covariance of dx = F x dt + sqrt(q2) dW on e'
@@ -456,29 +466,49 @@ class Plant:
             Phi = E[2:, 2:].T
             Q = Phi @ E[:2, 2:]
             hit = (Phi, np.linalg.cholesky(0.5 * (Q + Q.T) + 1e-15 * np.eye(2)))
-            self._nav_pos_cache[key] = hit
+            self._nav_cache[key] = hit
         return hit
 
-    def nav_error(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
-        """Advance the estimate's velocity and position errors over ``dt_s`` and move the
-        horizontal state of ``rows`` (bool (nv,), default all) by their changes (module
-        docstring). Rows not given keep their errors."""
-        self._nav_velocity(rng, dt_s, rows)
-        P = self.params
-        std, tau = P.nav_position_error_m, P.nav_position_error_tau_s
-        if std <= 0 or tau <= 0 or dt_s <= 0:
-            return
-        Phi, C = self._nav_pos_step(dt_s)
-        x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
+    def _gm2_advance(self, rng, x: np.ndarray, tau_s: float, dt_s: float, rows) -> np.ndarray:
+        """The unit-variance states ``x`` (nv, h, 2) one step on, the value clipped at
+        ``bound_sigma``; a fraction ``nav_error_shared`` of the driving noise's variance is one
+        draw for every vehicle. Rows not given keep their state."""
+        Phi, C = self._gm2_step(dt_s, tau_s)
         z = rng.standard_normal(x.shape)
+        rho = self.params.nav_error_shared
+        if rho > 0:
+            z = math.sqrt(1.0 - rho) * z + math.sqrt(rho) * rng.standard_normal(x.shape[1:])
         new = x @ Phi.T + z @ C.T
-        c = P.bound_sigma
+        c = self.params.bound_sigma
         new[..., 0] = np.clip(new[..., 0], -c, c)
         if rows is not None:
             new = np.where(np.asarray(rows, dtype=bool)[:, None, None], new, x)
-        h = x.shape[1]
-        self.p[:, :h] += std * (new[..., 0] - x[..., 0])
-        self.nav_p_err = new
+        return new
+
+    def nav_error(self, rng: np.random.Generator, dt_s: float, rows=None) -> None:
+        """Advance the estimate's velocity and position errors over ``dt_s`` and move the
+        horizontal state of ``rows`` (bool (nv,), default all) as the module docstring says:
+        the velocity by the velocity error's change, the position by minus the velocity error
+        (trapezoidal over the step) and by the position error's change. Rows not given keep
+        their errors and their state; no error, no draw."""
+        P = self.params
+        h = self.nav_v_state.shape[1]
+        on = np.ones(self.nv, dtype=bool) if rows is None else np.asarray(rows, dtype=bool)
+        std_v = np.array([P.nav_velocity_error_m_s, P.nav_velocity_error_east_m_s])[:h]
+        if np.any(std_v > 0) and P.nav_velocity_error_tau_s > 0 and dt_s > 0:
+            x = self.nav_v_state
+            new = self._gm2_advance(rng, x, P.nav_velocity_error_tau_s, dt_s, rows)
+            e_old, e_new = std_v * x[..., 0], std_v * new[..., 0]
+            self.v[:, :h] += e_new - e_old
+            self.p[on, :h] -= 0.5 * (e_old[on] + e_new[on]) * dt_s
+            self.nav_v_state = new
+            self.nav_v_err = e_new
+        std_p, tau_p = P.nav_position_error_m, P.nav_position_error_tau_s
+        if std_p > 0 and tau_p > 0 and dt_s > 0:
+            x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
+            new = self._gm2_advance(rng, x, tau_p, dt_s, rows)
+            self.p[:, :h] += std_p * (new[..., 0] - x[..., 0])
+            self.nav_p_err = new
 
     def measure(
         self, rng: np.random.Generator, rows: np.ndarray | list[int] | int | None = None

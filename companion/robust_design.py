@@ -52,11 +52,14 @@ __all__ = ["RobustDesign", "design_robust", "design_robust_cached", "full_model"
 
 def _nav_per_period(bel, period_s: float) -> float:
     """RMS acceleration [m/s^2] that the estimate error of the stack adds over one period:
-    the std of an Ornstein-Uhlenbeck velocity's change over ``period_s``, divided by it."""
+    the std of the change over ``period_s`` of a critically damped second-order Gauss-Markov
+    velocity (autocorrelation rho(T) = (1 + T / tau) exp(-T / tau), change std
+    ``std sqrt(2 (1 - rho(T)))``, :mod:`companion.plant`), divided by the period."""
     std, tau = bel.nav_velocity_error_m_s, bel.nav_velocity_error_tau_s
     if std <= 0 or tau <= 0:
         return 0.0
-    return std * math.sqrt(1.0 - math.exp(-2.0 * period_s / tau)) / period_s
+    x = period_s / tau
+    return std * math.sqrt(2.0 * (1.0 - (1.0 + x) * math.exp(-x))) / period_s
 
 
 @dataclass(frozen=True)

@@ -90,9 +90,11 @@ def plant_params_from_scenario(s: Scenario) -> PlantParams:
         "position_noise_m",
         "velocity_noise_m_s",
         "nav_velocity_error_m_s",
+        "nav_velocity_error_east_m_s",
         "nav_velocity_error_tau_s",
         "nav_position_error_m",
         "nav_position_error_tau_s",
+        "nav_error_shared",
     )
     name = cfg.preset
     if name == "ideal" and cfg.tau_s > 0:

@@ -269,7 +269,10 @@ class Fleet:
             elif self._gust_age >= P.gust_hold_s - 1e-9:
                 plant.update_wind(self.rng, P.gust_hold_s)
                 self._gust_age = 0.0
-        if pp.nav_velocity_error_m_s > 0 or pp.nav_position_error_m > 0:  # in the air only
+        if (
+            max(pp.nav_velocity_error_m_s, pp.nav_velocity_error_east_m_s, pp.nav_position_error_m)
+            > 0
+        ):  # in the air only
             plant.nav_error(self.rng, dt, rows=self.motors_on & ~self.landed)
         plant.step(
             acc,

@@ -278,34 +278,85 @@ def test_run_team_flies_the_plant_it_is_given_and_maps_the_legacy_keys():
     np.testing.assert_array_equal(ideal.fine_pos_m, c.fine_pos_m)
 
 
-def test_nav_error_moves_the_estimate_as_its_process_says_and_stays_bounded():
-    """The stack's estimate error (PX4 EKF2 on SIH): an Ornstein-Uhlenbeck velocity error whose
-    changes move the state. Open loop (acceleration 0, no velocity loop) the state's velocity is
-    the error itself: stationary std, per-period change and bound as stated."""
-    std, tau, ts = 0.15, 5.0, 0.2
-    p = PlantParams(nav_velocity_error_m_s=std, nav_velocity_error_tau_s=tau)
+def _gm2_rho(t: float, tau: float) -> float:
+    """Autocorrelation of a critically damped second-order Gauss-Markov process."""
+    return (1 + t / tau) * math.exp(-t / tau)
+
+
+def test_nav_velocity_error_is_smooth_per_axis_and_the_position_follows_the_truth():
+    """The stack's estimate error (PX4 EKF2 on SIH): a critically damped velocity error, north
+    and east stds of their own, whose changes move the state's velocity while the state's
+    position moves with the true velocity. Open loop (acceleration 0, no velocity loop) the
+    truth stands still: the reported velocity is the error itself, with the stated std,
+    autocorrelation, per-period change and bound, and the reported position stays put."""
+    north, east, tau, ts = 0.13, 0.22, 1.5, 0.2
+    p = PlantParams(
+        nav_velocity_error_m_s=north, nav_velocity_error_east_m_s=east, nav_velocity_error_tau_s=tau
+    )
     nv = 400
     plant = Plant(p, np.zeros((nv, 3)), np.zeros((nv, 3)), ts)
     rng = np.random.default_rng(1)
-    vs = []
-    for _ in range(200):
+    vs, ps = [], []
+    for _ in range(300):
         plant.nav_error(rng, ts)
         plant.step(np.zeros((nv, 3)))
         vs.append(plant.v.copy())
-    v = np.array(vs)  # (steps, nv, 3)
+        ps.append(plant.p.copy())
+    v, pos = np.array(vs), np.array(ps)  # (steps, nv, 3)
     np.testing.assert_array_equal(v[..., 2], 0.0)  # horizontal only
-    late = v[100:, :, :2]  # 20 s: four correlation times, stationary
-    assert late.std() == pytest.approx(std, rel=0.1)
-    dv = np.diff(v[:, :, :2], axis=0)
-    assert dv.std() == pytest.approx(std * math.sqrt(1 - math.exp(-2 * ts / tau)), rel=0.1)
-    assert np.abs(v).max() <= p.bound_sigma * std + 1e-12
+    late = v[75:]  # after 15 s: ten time constants, stationary
+    for axis, std in ((0, north), (1, east)):
+        e = late[..., axis]
+        assert e.std() == pytest.approx(std, rel=0.1)
+        for lag in (1.0, 2.0, 3.0):
+            k = int(round(lag / ts))
+            ac = float((e[:-k] * e[k:]).mean() / (e * e).mean())
+            assert ac == pytest.approx(_gm2_rho(lag, tau), abs=0.06)
+        change = math.sqrt(2 * (1 - _gm2_rho(ts, tau)))  # smooth: 0.13 std per 0.2 s
+        assert np.diff(e, axis=0).std() == pytest.approx(std * change, rel=0.1)
+        assert np.abs(v[..., axis]).max() <= p.bound_sigma * std + 1e-12
+    # the step integrates the reported velocity, the estimate takes the error back out: what
+    # is left telescopes to half a step of the last error
+    assert np.abs(pos[..., :2]).max() <= 0.5 * ts * p.bound_sigma * east + 1e-12
     # rows not given keep their error and their state; no error, no draw (runs stay seeded)
     q = Plant(p, np.zeros((2, 3)), np.zeros((2, 3)), ts)
-    q.nav_error(np.random.default_rng(2), ts, rows=np.array([True, False]))
-    assert np.any(q.v[0] != 0) and np.all(q.v[1] == 0)
+    for _ in range(5):
+        q.nav_error(np.random.default_rng(2), ts, rows=np.array([True, False]))
+    assert np.any(q.v[0] != 0) and np.any(q.p[0] != 0)
+    assert np.all(q.v[1] == 0) and np.all(q.p[1] == 0)
     r = np.random.default_rng(3)
     Plant(PlantParams(), np.zeros((2, 3)), np.zeros((2, 3)), ts).nav_error(r, ts)
     assert r.random() == np.random.default_rng(3).random()
+
+
+def test_nav_error_shared_between_vehicles_as_stated():
+    """SIH seeds its sensor noise with a fixed value, so instances booted together fly nearly
+    the same estimate error: ``nav_error_shared`` is the fraction of the variance common to
+    every vehicle, so two vehicles' errors correlate by that fraction (and not at all
+    without it)."""
+    ts = 0.2
+    for shared in (0.0, 0.6):
+        p = PlantParams(
+            nav_velocity_error_m_s=0.1,
+            nav_velocity_error_east_m_s=0.1,
+            nav_velocity_error_tau_s=1.5,
+            nav_position_error_m=0.1,
+            nav_position_error_tau_s=2.0,
+            nav_error_shared=shared,
+        )
+        plant = Plant(p, np.zeros((2, 2)), np.zeros((2, 2)), ts)
+        rng = np.random.default_rng(7)
+        ev, ep = [], []
+        for _ in range(20000):
+            plant.nav_error(rng, ts)
+            ev.append(plant.nav_v_err.copy())
+            ep.append(plant.nav_p_err[..., 0].copy())
+        for e in (np.array(ev), np.array(ep)):  # (steps, 2 vehicles, 2 axes)
+            for axis in (0, 1):
+                c = np.corrcoef(e[:, 0, axis], e[:, 1, axis])[0, 1]
+                assert c == pytest.approx(shared, abs=0.1)
+    with pytest.raises(ValueError, match="nav_error_shared"):
+        PlantParams(nav_error_shared=1.5)
 
 
 def test_a_velocity_loop_pulls_the_estimate_back():
@@ -314,6 +365,7 @@ def test_a_velocity_loop_pulls_the_estimate_back():
     is what PX4's velocity + feed-forward mode does with EKF2's corrections)."""
     p = PRESETS["px4-sih-velff"]
     assert p.nav_velocity_error_m_s > 0
+    p = p.with_(nav_velocity_error_east_m_s=p.nav_velocity_error_m_s)  # one std for the ratio
     nv, ts = 200, 0.02
     plant = Plant(p, np.zeros((nv, 2)), np.zeros((nv, 2)), ts)
     rng = np.random.default_rng(4)
@@ -323,10 +375,11 @@ def test_a_velocity_loop_pulls_the_estimate_back():
         plant.step(np.zeros((nv, 2)), np.zeros((nv, 2)))
         if k >= 1000:
             err.append(plant.v.copy())
-    # a P loop of gain kv high-passes the error: std e / sqrt(1 + kv tau) = 0.31 of the open
-    # loop's; the stack's dead time and I term make it somewhat larger, never the open loop's
+    # a P loop of gain kv high-passes the error, s / (s + kv); on the critically damped
+    # spectrum 4 std^2 w0^3 / (w^2 + w0^2)^2, w0 = 1 / tau, that leaves std / (1 + kv tau)
+    # (0.27 of the open loop's); the stack's dead time and I term make it somewhat larger
     ratio = float(np.std(err)) / p.nav_velocity_error_m_s
-    first_order = 1.0 / math.sqrt(1.0 + p.kv_vel_per_s * p.nav_velocity_error_tau_s)
+    first_order = 1.0 / (1.0 + p.kv_vel_per_s * p.nav_velocity_error_tau_s)
     assert 0.8 * first_order < ratio < 0.5
 
 

@@ -127,8 +127,10 @@ def test_the_stacks_estimate_error_reaches_the_belief_and_widens_the_tube():
     d = _doc()  # feet
     d["plant"] = {"preset": "px4-sih-velff"}
     s = parse_scenario(d, "x.toml")
-    assert s.plant.nav_velocity_error_m_s == pytest.approx(0.15)
-    assert s.belief.nav_velocity_error_m_s == s.plant.nav_velocity_error_m_s
+    assert s.plant.nav_velocity_error_m_s == pytest.approx(0.13)
+    assert s.plant.nav_velocity_error_east_m_s == pytest.approx(0.22)
+    assert s.plant.nav_error_shared == pytest.approx(0.6)
+    assert s.belief.nav_velocity_error_m_s == s.plant.nav_velocity_error_east_m_s  # the larger
     d["model"]["nav_velocity_error"] = 0.0
     s0 = parse_scenario(d, "x.toml")
     assert s0.belief.nav_velocity_error_m_s == 0.0 and s0.plant.nav_velocity_error_m_s > 0
@@ -136,8 +138,18 @@ def test_the_stacks_estimate_error_reaches_the_belief_and_widens_the_tube():
     narrow = design_robust(s0, design_sets(s0)).tube
     assert wide.e_vel_m_s > 2 * narrow.e_vel_m_s and wide.e_pos_m > 2 * narrow.e_pos_m
     # in the file's units, and checked
-    d["plant"]["nav_velocity_error"] = 0.5  # ft/s
-    assert parse_scenario(d, "x.toml").plant.nav_velocity_error_m_s == pytest.approx(0.5 * FT)
-    d["plant"]["nav_velocity_error"] = -1.0
-    with pytest.raises(ConfigError, match=r"x\.toml.*plant\.nav_velocity_error"):
-        parse_scenario(d, "x.toml")
+    d["plant"]["nav_velocity_error"] = 0.5  # ft/s, both axes
+    pl = parse_scenario(d, "x.toml").plant
+    assert pl.nav_velocity_error_m_s == pytest.approx(0.5 * FT)
+    assert pl.nav_velocity_error_east_m_s == pytest.approx(0.5 * FT)
+    d["plant"]["nav_velocity_error_east"] = 0.8  # east of its own
+    pl = parse_scenario(d, "x.toml").plant
+    assert pl.nav_velocity_error_m_s == pytest.approx(0.5 * FT)
+    assert pl.nav_velocity_error_east_m_s == pytest.approx(0.8 * FT)
+    d["plant"]["nav_error_shared"] = 0.3  # a fraction, no unit
+    assert parse_scenario(d, "x.toml").plant.nav_error_shared == pytest.approx(0.3)
+    for key, bad in (("nav_velocity_error", -1.0), ("nav_error_shared", 1.5)):
+        d2 = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+        d2["plant"][key] = bad
+        with pytest.raises(ConfigError, match=rf"x\.toml.*plant\.{key}"):
+            parse_scenario(d2, "x.toml")

@@ -62,7 +62,12 @@ def test_sim_sends_the_feedforward_and_reaches_formation_on_px4():
     error is left out here: it is a disturbance of its own (test_plant), not the drag law."""
     s = load_scenario("configs/launch_three_px4.toml")
     assert s.plant.nav_velocity_error_m_s > 0  # the preset has it; this test flies without
-    quiet = dataclasses.replace(s.plant, nav_velocity_error_m_s=0.0, nav_position_error_m=0.0)
+    quiet = dataclasses.replace(
+        s.plant,
+        nav_velocity_error_m_s=0.0,
+        nav_velocity_error_east_m_s=0.0,
+        nav_position_error_m=0.0,
+    )
     s = dataclasses.replace(s, plant=quiet)
     ident = IDENTIFIED_BELIEFS["px4-sih-velff"]
     assert s.belief.drag_ff_per_s == ident["drag_ff_per_s"]

@@ -86,7 +86,12 @@ def _world(flavour: str, plant: str | None):
         # it): a step replay compares the deterministic response; the estimate error is held
         # against team flights (docs/plants.md, tests/test_plant.py)
         name = plant or FLAVOUR_PLANT[flavour]
-        kw["plant"] = preset(name, nav_velocity_error_m_s=0.0, nav_position_error_m=0.0)
+        kw["plant"] = preset(
+            name,
+            nav_velocity_error_m_s=0.0,
+            nav_velocity_error_east_m_s=0.0,
+            nav_position_error_m=0.0,
+        )
     return World(scenario, flavour, base_port=free_port_range(1, stride), n_vehicles=1, **kw)
 
 
