@@ -651,20 +651,44 @@ class VehicleScheme:
         return self._detour_cache
 
     def _detour(self, inp: LocalInput, wp: np.ndarray, t_s: float, nbrs) -> LocalInput:
-        """Aim P_i(t) at a waypoint: a reference at ``wp`` moving with the formation (the corners
-        are those of peers that fly with it; a static wp made the mover stop there and fall
-        behind), the own slot at 0 and the neighbours' slots such that their aims (and the
-        formation-keeping offsets) are unchanged."""
+        """Aim P_i(t) at a waypoint, the own slot at 0 and the neighbours' slots such that their
+        aims (and the formation-keeping offsets) are unchanged.
+
+        The aim is a reference at ``wp`` moving with the formation: the corners are mostly
+        those of peers' zones, which fly with it (a static wp made the mover stop there and fall
+        behind). An obstacle does not move, though: where the moving aim would run into one
+        over the horizon, it stops at its last point outside the enlarged box and stays there
+        for the rest of the horizon. Dragged into the box, the aim held a vehicle braking at
+        the face (the terminal set) 0.8-1.7 m short of the corner for 20 s (6-vehicle run 7,
+        docs/LIVENESS.md section 4). Holding the aim at ``wp`` whenever it would enter a box
+        sent a vehicle that had just passed a corner back to it (run 16, 46.8 -> 81.0 s). The
+        reference velocity (the terminal speed's target) stays the formation's either way."""
         n = self.n_axes
         ref = self._reference(t_s)
         goals = ref[0][None, :] + inp.slot_neighbours_m
+        along = ref - ref[0]
+        k = self._first_in_obstacle(wp[None, :n] + along)
+        if k is not None:  # stops where it would enter (k = 0: wp itself; not from waypoint())
+            along[k:] = along[max(k - 1, 0)]
         return replace(
             inp,
-            reference_m=wp[None, :n] + (ref - ref[0]),
+            reference_m=wp[None, :n] + along,
             reference_velocity_m_s=self.scenario.formation.reference_velocity_m_s[:n],
             slot_self_m=np.zeros(n),
-            slot_neighbours_m=(goals - wp).reshape(len(nbrs), n),
+            slot_neighbours_m=(goals - wp[:n]).reshape(len(nbrs), n),
         )
+
+    def _first_in_obstacle(self, pts: np.ndarray) -> int | None:
+        """Index of the first point of ``pts`` (K, n_axes) inside an obstacle enlarged by the
+        obstacle margin of P_i(t), None if none is."""
+        if len(self._obstacles) == 0:
+            return None
+        m = self.params.obstacle_margin_m
+        lo = self._obstacles[:, 0][None] - m  # (1, n_obs, n_axes)
+        hi = self._obstacles[:, 1][None] + m
+        p = pts[:, None, :]
+        inside = np.any(np.all((p > lo) & (p < hi), axis=2), axis=1)
+        return int(np.argmax(inside)) if inside.any() else None
 
     def _hold(self, t_s: float, x: np.ndarray, directive, nb_ids) -> StepResult:
         """Hold by the emergency controller (logic state 1) while another vehicle recovers."""

@@ -219,3 +219,37 @@ def test_a_vehicle_pushed_out_of_its_slot_is_not_stuck_at_once():
         rec.update(t, np.array([0.0, 2.0]), peer)
         t += 0.2
     assert rec.episodes == 1
+
+
+def test_a_detour_aim_moving_with_the_formation_stops_where_it_would_enter_an_obstacle():
+    # the paper preset flies north; its east tower spans north 4.9-9.1 m, east 11.6-14.0 m.
+    # Before, the aim always moved with the formation: one just south of the tower's face ran
+    # into the box over the horizon, and braking to the face (the terminal set) held the
+    # vehicle short of the corner for 20 s (bench_liveness 6-vehicle run 7: never in formation)
+    s = load_scenario(DEFAULT_CONFIG)
+    vs = VehicleScheme(s, 0)
+    v_ref = s.formation.reference_velocity_m_s[:2]
+    assert v_ref[0] > 0 and v_ref[1] == 0
+    inp, nbrs, _ = vs.local_input(0.0, np.zeros(vs.params.n_states), [])
+    tower = next(ob for ob in s.obstacles if ob.min_m[1] > 0)
+    m = vs.params.obstacle_margin_m
+    lo, hi = tower.min_m[:2] - m, tower.max_m[:2] + m
+    south = lo[0] - 0.2
+    moving = vs._reference(0.0) - vs._reference(0.0)[0]
+    assert moving[-1, 0] > 1.0  # the horizon would carry the aim a metre and more
+
+    def inside(q):
+        return np.all(q > lo, axis=-1) & np.all(q < hi, axis=-1)
+
+    face = np.array([south, 0.5 * (lo[1] + hi[1])])  # in front of the face
+    assert inside(face + moving).any()  # what the aim was before
+    d = vs._detour(inp, face, 0.0, nbrs)
+    assert not inside(d.reference_m).any()
+    step = float(np.linalg.norm(moving[1]))
+    assert np.all(np.linalg.norm(d.reference_m - face, axis=1) <= 0.2 + step)  # up to the face
+    assert np.allclose(d.reference_m[-1], d.reference_m[-2])  # and stays there
+    assert np.allclose(d.reference_velocity_m_s, v_ref)  # the terminal speed's target unchanged
+
+    corner = np.array([south, lo[1] - 0.2])  # off the box's side: flies past it as before
+    d = vs._detour(inp, corner, 0.0, nbrs)
+    assert np.allclose(d.reference_m, corner[None, :] + moving)
