@@ -188,16 +188,27 @@ def lower_bound_axis_s(s, design=None) -> float:
     return worst
 
 
-def fly(n_vehicles: int, k: int, seed: int | None = None, terminal_set: bool | None = None) -> dict:
-    """Run ``k`` flown in-process; ``terminal_set`` overrides the scenario's ``[rhc]
-    terminal_set`` (the on / off comparison of BENCHMARKS.md)."""
+def fly(
+    n_vehicles: int,
+    k: int,
+    seed: int | None = None,
+    terminal_set: bool | None = None,
+    duration_s: float = DURATION_S,
+) -> dict:
+    """Run ``k`` flown in-process for ``duration_s``; ``terminal_set`` overrides the scenario's
+    ``[rhc] terminal_set`` (the on / off comparison of BENCHMARKS.md). The geometry does not
+    depend on ``duration_s`` (the obstacles are spread over the fixed 40 s route), so a longer
+    flight is the same run given more time: the way to fly the 12- and 20-vehicle runs whose
+    lower bound exceeds 90 s."""
     from companion.team import run_team, summarize
 
     s = scenario(n_vehicles, k, seed)
     if terminal_set is not None:
         s = replace(s, rhc=replace(s.rhc, terminal_set=terminal_set))
+    if duration_s != DURATION_S:
+        s = replace(s, sim=replace(s.sim, duration_s=duration_s))
     t0 = time.perf_counter()
-    run = run_team(s, duration_s=DURATION_S)
+    run = run_team(s, duration_s=duration_s)
     summ = summarize(run)
     tf = summ["time_to_formation_s"]
     lb = lower_bound_s(s)
@@ -205,6 +216,7 @@ def fly(n_vehicles: int, k: int, seed: int | None = None, terminal_set: bool | N
     return {
         "vehicles": n_vehicles,
         "run": k,
+        "duration_s": duration_s,
         "time_to_formation_s": tf,
         "lower_bound_s": round(lb, 2),
         "ratio": None if tf is None else round(tf / max(lb, 1e-6), 2),
@@ -228,12 +240,16 @@ def _ratio(rows: list[dict], key: str, q: float):
     return None if not xs else round(float(np.percentile(xs, q)), 2)
 
 
-HOLD_S = 2.0  # the preset's formation_hold_s: a run needs bound + hold <= DURATION_S
+HOLD_S = 2.0  # the preset's formation_hold_s: a run needs bound + hold <= its duration
 
 
 def summarize_rows(rows: list[dict]) -> dict:
     done = [r for r in rows if r["time_to_formation_s"] is not None]
-    reach = [r for r in rows if r.get("lower_bound_axis_s", 0.0) + HOLD_S <= DURATION_S]
+    reach = [
+        r
+        for r in rows
+        if r.get("lower_bound_axis_s", 0.0) + HOLD_S <= r.get("duration_s", DURATION_S)
+    ]
     tf = [r["time_to_formation_s"] for r in done]
     ratio = [r["ratio"] for r in done]
     return {
@@ -307,11 +323,21 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
         help="fly P_i(t) with / without the braking terminal set whatever the default "
         "([rhc] terminal_set, docs/LIVENESS.md section 4)",
     )
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=DURATION_S,
+        help=f"flight time per run, s (default {DURATION_S:g}; the same geometry given more "
+        "time, for runs whose lower bound exceeds it)",
+    )
     args = ap.parse_args(argv)
+    if not args.duration > 0:
+        ap.error(f"--duration must be a positive number of seconds, got {args.duration}")
     terminal_set = None if args.terminal_set is None else args.terminal_set == "on"
     a, b = (int(x) for x in args.runs.split(":"))
     for k in range(a, b):
-        print(json.dumps(fly(args.vehicles, k, args.seed, terminal_set)), flush=True)
+        row = fly(args.vehicles, k, args.seed, terminal_set, args.duration)
+        print(json.dumps(row), flush=True)
     return 0
 
 
