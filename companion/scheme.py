@@ -318,6 +318,25 @@ class VehicleScheme:
         half = max(need - self.params.obstacle_margin_m + drift, 1e-3)
         return np.stack([c - half, c + half])
 
+    def _tangled(self, x: np.ndarray, p: PeerInfo) -> bool:
+        """Whether ``p`` is a neighbour in emergency whose zone already overlaps the own one
+        and that this vehicle plans against as a static box (:meth:`_holder_box`: not closer
+        than now) instead of by (16a).
+
+        Two emergency stops can end closer than the zone separation 2 hw (their zones are
+        only each one's own stop's bound). Against such a neighbour (16a) can never be
+        feasible again: both stay in emergency and wait for each other for ever (6-vehicle
+        run 87 of the liveness benchmark: three vehicles stood 3.9-4.0 m apart, 2 hw = 4.6 m,
+        for 60 s). The neighbour stops round r_e, which everybody knows, so the box is exact
+        for it while it stays in emergency, and it does: its own P_j(t) still has this
+        vehicle by (16a), infeasible until the two are 2 hw apart. So only one of the two
+        boxes the other: a nominal vehicle, or of two in emergency the one with the lower id
+        (never both moving, each assuming the other stands)."""
+        if not p.emergency or (self.mode is Mode.EMERGENCY and self.id > p.id):
+            return False
+        n = self.n_axes
+        return bool(np.max(np.abs(x[:n] - p.x[:n])) < 2.0 * self.params.zone_half_width_m)
+
     def project_velocity(self, v: np.ndarray) -> np.ndarray:
         """``v`` (n_axes,) scaled onto Xi_v when outside it by at most ``xi_v_tolerance``."""
         H, h = self.design.xi_v.H, self.design.xi_v.h
@@ -418,6 +437,7 @@ class VehicleScheme:
         # in a moving formation solves its own P_i(t) and stays a neighbour
         moving = bool(np.any(self.scenario.formation.reference_velocity_m_s[:n] != 0.0))
         held = [p for p in usable if p.id in holders and (p.emergency or not moving)]
+        held += [p for p in usable if p not in held and self._tangled(x, p)]
         usable = [p for p in usable if p.id not in {q.id for q in held}]
         positions = np.vstack([x[:n]] + [p.x[:n] for p in usable]) if usable else x[None, :n]
         rhc = self.scenario.rhc

@@ -5,6 +5,7 @@ this file, independently of the controller and of companion.team's own summary.
 """
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -148,6 +149,51 @@ def test_stale_peer_becomes_an_obstacle_not_a_neighbour():
     if res.plan is not None and res.plan.feasible:
         gap = 8.0 - reach - 2 * hw - res.plan.states_self[:, 0]
         assert np.all(gap >= -1e-6)
+
+
+def _tangled_pair():
+    """Two vehicles at rest 0.85 x 2 hw apart (zones overlapping, 4-5 collision distances
+    apart), each with its slot 10 m away on its own side."""
+    probe = VehicleScheme(build([[0.0, 0.0], [30.0, 0.0]], [[0.0, 0.0], [30.0, 0.0]]), 0)
+    d = 0.85 * 2 * probe.params.zone_half_width_m
+    s = build([[0.0, 0.0], [d, 0.0]], [[-10.0, 0.0], [d + 10.0, 0.0]], duration_s=40.0)
+    assert d > 3 * s.protection.collision_distance_m
+    return s, d
+
+
+def test_emergency_neighbours_with_overlapping_zones_untangle_one_at_a_time():
+    # two emergency stops can end closer than 2 hw; against each other (16a) is then
+    # infeasible for ever and both stood still (liveness benchmark, 6-vehicle run 87: 60 s).
+    # The lower id plans against the other as a box at the current separation; the other
+    # keeps (16a) and waits in emergency.
+    s, d = _tangled_pair()
+    one, two = VehicleScheme(s, 0), VehicleScheme(s, 1)
+    x1, x2 = np.zeros(4), np.array([d, 0.0, 0.0, 0.0])
+    peer = {1: PeerInfo(id=1, x=x1), 2: PeerInfo(id=2, x=x2)}
+    assert one.step(0.0, x1, [peer[2]]).mode is Mode.EMERGENCY  # both nominal: (16a) fails
+    assert two.step(0.0, x2, [peer[1]]).mode is Mode.EMERGENCY
+    em1 = PeerInfo(id=1, x=x1, emergency=True, r_e_pos_m=x1[:2])
+    em2 = PeerInfo(id=2, x=x2, emergency=True, r_e_pos_m=x2[:2])
+    r1 = one.step(0.2, x1, [em2])
+    assert r1.mode is Mode.NOMINAL and r1.neighbours == ()
+    # never closer to the other's stop than now (infinity norm, as the zones)
+    gap = np.max(np.abs(r1.plan.states_self[:, :2] - x2[:2]), axis=1)
+    assert np.all(gap >= d - 1e-2), gap
+    assert two.step(0.2, x2, [em1]).mode is Mode.EMERGENCY  # the higher id waits ...
+    r2 = two.step(0.4, x2, [PeerInfo(id=1, x=x1)])
+    assert r2.mode is Mode.EMERGENCY  # ... also once the other is nominal, until 2 hw apart
+
+
+def test_a_tangled_pair_separates_and_reaches_its_slots_by_the_scheme_alone():
+    # without the dead-lock recovery (whose turns, one at a time, freed a pair like this but
+    # not run 87's row of three in time): the tangle itself must not be a dead-lock
+    s, _ = _tangled_pair()
+    s = replace(s, rhc=replace(s.rhc, deadlock_recovery=False))
+    run = run_team(s)
+    assert run.mode[0].tolist() == [1, 1]
+    summ = summarize(run)
+    assert summ["time_to_formation_s"] is not None, final_slot_errors(run)
+    assert min_pair_distance(run) > s.protection.collision_distance_m
 
 
 @pytest.mark.parametrize("seed", [0, 1])
