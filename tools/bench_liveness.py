@@ -3,7 +3,8 @@
 The geometry-only randomization: :class:`companion.randomize.RandomizeOptions` with every
 disturbance zeroed (wind, lag, noise, peer loss and delay), obstacles spread over a 40 s route,
 for 6 vehicles (the paper preset as base), 12 (configs/scale_12.toml) and 20 (the first 20 of
-configs/scale_50.toml). Each run flies 90 s in-process (:func:`companion.team.run_team`) with
+configs/scale_50.toml). Each run flies in-process (:func:`companion.team.run_team`), 90 s for
+6 vehicles and 150 s for 12 and 20 (``DURATIONS_S``; ``--duration`` overrides), with
 the solver time limit lifted, so that the figures do not depend on how busy the machine is.
 
 Per team size: completion rate (formation reached and held), time to formation p50 / p95 and
@@ -49,6 +50,10 @@ GEOMETRY_ONLY = RandomizeOptions(
 )
 SEEDS = {6: 1111, 12: 1212, 20: 2020}
 DURATION_S = 90.0
+# per team size: the issue's 90 s for 6; the large teams' random slots can lie further ahead
+# than any planner with this Xi_v closes in 90 s (12-vehicle runs 1, 3, 7: axis lower bounds
+# 90-110 s), so they get 150 s, the same geometry given more time (fly()).
+DURATIONS_S = {6: DURATION_S, 12: 150.0, 20: 150.0}
 TARGETS = {6: 0.98, 12: 0.95, 20: 0.95}  # completion
 TARGET_P50_RATIO = 1.5  # 6 vehicles
 
@@ -277,17 +282,18 @@ def summarize_rows(rows: list[dict]) -> dict:
 def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> dict:
     """Fly ``runs[n]`` scenarios per team size (default 12 / 5 / 3; ``quick``: 3 / 1 / 0)."""
     runs = runs or ({6: 3, 12: 1, 20: 0} if quick else {6: 12, 12: 5, 20: 3})
-    out: dict = {"duration_s": DURATION_S, "seeds": SEEDS, "sizes": {}}
+    out: dict = {"duration_s": DURATIONS_S, "seeds": SEEDS, "sizes": {}}
     table = [
-        "| vehicles | runs | completion | reachable runs: completion | formation p50 / p95 "
+        "| vehicles | duration | runs | completion | reachable runs: completion "
+        "| formation p50 / p95 "
         "| ratio to bound p50 / p95 | ratio to axis bound p50 / p95 | recoveries / run "
         "| collisions |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for nv, count in runs.items():
         if count <= 0:
             continue
-        rows = [fly(nv, k) for k in range(count)]
+        rows = [fly(nv, k, duration_s=DURATIONS_S[nv]) for k in range(count)]
         summ = summarize_rows(rows)
         summ["target_completion"] = TARGETS[nv]
         summ["meets_target"] = bool(
@@ -297,7 +303,7 @@ def bench_liveness(quick: bool = False, runs: dict[int, int] | None = None) -> d
         )
         out["sizes"][str(nv)] = {"summary": summ, "rows": rows}
         table.append(
-            f"| {nv} | {summ['runs']} | {100 * summ['completion']:.0f} % | "
+            f"| {nv} | {DURATIONS_S[nv]:g} s | {summ['runs']} | {100 * summ['completion']:.0f} % | "
             f"{summ['reachable']}: {100 * summ['completion_reachable']:.0f} % | "
             f"{summ['formation_p50_s']} / {summ['formation_p95_s']} s | "
             f"{summ['ratio_p50']} / {summ['ratio_p95']} | "
@@ -326,11 +332,13 @@ def main(argv: list[str] | None = None) -> int:  # pragma: no cover - thin CLI
     ap.add_argument(
         "--duration",
         type=float,
-        default=DURATION_S,
-        help=f"flight time per run, s (default {DURATION_S:g}; the same geometry given more "
-        "time, for runs whose lower bound exceeds it)",
+        default=None,
+        help="flight time per run, s (default 90 for 6 vehicles, 150 for 12 and 20; the same "
+        "geometry given more time, for runs whose lower bound exceeds it)",
     )
     args = ap.parse_args(argv)
+    if args.duration is None:
+        args.duration = DURATIONS_S[args.vehicles]
     if not args.duration > 0:
         ap.error(f"--duration must be a positive number of seconds, got {args.duration}")
     terminal_set = None if args.terminal_set is None else args.terminal_set == "on"
