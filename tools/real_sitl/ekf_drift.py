@@ -2,8 +2,8 @@
 
     PYTHONPATH=/path/to/pyulog python -m tools.real_sitl.ekf_drift RUN_DIR LAUNCH_OUT [--npz F]
 
-``RUN_DIR`` is the start script's (``RUN_DIR/px4_i/log/*/*.ulg``, the newest ulog of each
-instance), ``LAUNCH_OUT`` the ``formation launch`` output of the same flight (its
+``RUN_DIR`` is the start script's (``RUN_DIR/px4_i/log/*/*.ulg``, each instance's ulog
+of that flight), ``LAUNCH_OUT`` the ``formation launch`` output of the same flight (its
 ``start.json`` t0 and each companion's tlog, whose LOCAL_POSITION_NED ``time_boot_ms`` maps
 the autopilot's clock, the ulog's, onto team time). Prints, per vehicle and window after t0,
 the mean and RMS of the reported minus the true north / east velocity, the accelerometer bias
@@ -23,11 +23,16 @@ import numpy as np
 GRID_S = 0.05
 
 
-def _newest_ulog(inst_dir: Path) -> Path:
-    logs = sorted(inst_dir.glob("log/*/*.ulg"), key=lambda p: p.stat().st_mtime)
+def _flight_ulog(inst_dir: Path, after: float) -> Path:
+    """The instance's ulog of the flight that started at wall time ``after`` (the first one
+    last written after it: a run dir keeps the ulogs of every run)."""
+    logs = sorted(
+        (p for p in inst_dir.glob("log/*/*.ulg") if p.stat().st_mtime > after),
+        key=lambda p: p.stat().st_mtime,
+    )
     if not logs:
-        raise SystemExit(f"no ulog under {inst_dir}/log")
-    return logs[-1]
+        raise SystemExit(f"no ulog under {inst_dir}/log written after the flight's start")
+    return logs[0]
 
 
 def boot_of_t0(tlog: Path, sysid: int, t0_s: float) -> float:
@@ -61,7 +66,7 @@ def _quat_tilt_yaw(q: np.ndarray):
     return roll, pitch, yaw
 
 
-def series(ulg: Path, boot_t0_s: float, t_from: float = -30.0, t_to: float = 60.0) -> dict:
+def series(ulg: Path, boot_t0_s: float, t_from: float = -75.0, t_to: float = 60.0) -> dict:
     """The ulog's estimate and truth on a grid of time since t0 [s]."""
     from pyulog import ULog
 
@@ -129,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = float(json.loads((lo / "start.json").read_text())["t0_s"])
     keep: dict[str, np.ndarray] = {}
     for i in range(a.instances):
-        ulg = _newest_ulog(run / f"px4_{i}")
+        ulg = _flight_ulog(run / f"px4_{i}", (lo / "start.json").stat().st_mtime)
         b0 = boot_of_t0(lo / f"vehicle_{i + 1}.tlog", i + 1, t0)
         s = series(ulg, b0)
         print(f"vehicle {i + 1}: {ulg.name}, t0 at boot {b0:.2f} s")

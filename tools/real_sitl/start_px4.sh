@@ -13,7 +13,9 @@
 #
 # Environment: PX4_BUILD (default /work/realsitl/px4/build/px4_sitl_default), RUN_DIR
 # (/work/realsitl/run/px4), CONFIG (configs/launch_three_px4.toml, relative to the repository),
-# PYTHON (python3), READY_TIMEOUT_S (240, per boot).
+# PYTHON (python3), READY_TIMEOUT_S (240, per boot), PX4_PARAMS (optional "NAME=VALUE ..." set
+# and saved like SIH_LOC_H0 at the first boot, for experiments: e.g. "EKF2_GPS_DELAY=0"; give
+# such a run a RUN_DIR of its own, since the saved values stay there).
 set -u
 
 N=${1:?usage: start_px4.sh N}
@@ -88,6 +90,18 @@ for ((i = 0; i < N; i++)); do
 			die "instance $i: cannot set SIH_LOC_H0"
 		reboot=1
 	fi
+done
+for kv in ${PX4_PARAMS:-}; do
+	name=${kv%%=*} val=${kv#*=}
+	for ((i = 0; i < N; i++)); do
+		cur=$(param "$i" show -q "$name" 2>/dev/null | tr -d '[:space:]')
+		if awk -v a="$cur" -v b="$val" 'BEGIN { exit !(a == "" || (a - b) ^ 2 > 1e-9) }'; then
+			log "instance $i: $name $cur -> $val (PX4_PARAMS; saved; boots again)"
+			param "$i" set "$name" "$val" >/dev/null && param "$i" save >/dev/null ||
+				die "instance $i: cannot set $name"
+			reboot=1
+		fi
+	done
 done
 if [ "$reboot" = 1 ]; then
 	stop_all
