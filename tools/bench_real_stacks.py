@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--ready-timeout", type=float, default=300.0)
     ap.add_argument("--no-emulator", action="store_true", help="skip the emulator comparison")
+    ap.add_argument(
+        "--no-real", action="store_true", help="emulator seeds only (--start is not run)"
+    )
     ap.add_argument("--runs", type=int, default=1, help="real runs and emulator seeds (1..N)")
     ap.add_argument(
         "--sih-seed", type=int, default=None, help="run k exports SIH_SEED=S+k-1 (patched PX4)"
@@ -112,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     ready = Path(a.run_dir) / "ready"
     result: dict = {"stack": a.stack, "config": cfg, "runs": a.runs}
     reals, emus, rc_real = [], [], 0
-    for k in range(1, a.runs + 1):
+    for k in range(1, 0 if a.no_real else a.runs + 1):
         tag = "" if a.runs == 1 else f"_{k}"
         real = out / f"real{tag}"
         launch = (
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
             flush=True,
         )
-    result["real"] = reals[0] if a.runs == 1 else reals
+    result["real"] = reals[0] if a.runs == 1 and reals else reals
     result["real_exit"] = rc_real
     if not a.no_emulator:
         for k in range(1, a.runs + 1):

@@ -163,3 +163,18 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def replay_error(orig_ulg: Path, replayed_ulg: Path, boot_t0_s: float, t_from=-40.0, t_to=60.0):
+    """(t, north error, east error) of a replayed estimate against the original flight's SIH
+    ground truth, on the grid of time since t0 (the replay keeps the original's clock)."""
+    from pyulog import ULog
+
+    grid = np.arange(t_from, t_to, GRID_S)
+    tru = _topic(ULog(str(orig_ulg)), "vehicle_local_position_groundtruth")
+    est = _topic(ULog(str(replayed_ulg)), "vehicle_local_position")
+
+    def og(d, k):
+        return np.interp(grid, d["timestamp"] * 1e-6 - boot_t0_s, d[k], left=np.nan, right=np.nan)
+
+    return grid, og(est, "vx") - og(tru, "vx"), og(est, "vy") - og(tru, "vy")
