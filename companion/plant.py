@@ -57,7 +57,17 @@ unclipped draw). So per axis
   error (``nav_position_error_m``, the same kind of process with time constant
   ``nav_position_error_tau_s``), whose changes move the state's position. A fraction
   ``nav_error_shared`` of each error's variance is common to every vehicle: SIH seeds its sensor
-  noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise;
+  noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise.
+  On top of that zero-mean error the estimate has a deterministic early north error of the
+  flight: it reads ``nav_north_underread_m_s * h(t_air)`` below the truth, with ``h(t) = (t / T)^n exp(n (1 -
+  t / T))`` (peak 1 at ``T = nav_north_underread_peak_s``, order ``n =
+  nav_north_underread_order``) of each vehicle's time in the air (the time its rows have been
+  given to :meth:`Plant.nav_error`), which moves the state like the random error (velocity by
+  its change, position with the truth). On PX4 SIH it is EKF2's: its gyro-bias estimate
+  leaves the ground phase about 1 mrad/s off on the pitch axis, so its pitch drifts nose-up in
+  the first half minute of flight, the accelerometer-bias estimate follows it with a lag (and
+  stops at EKF2_ABL_LIM), and the rest reads as a north acceleration: the reported north
+  velocity runs 0.1 m/s below the truth 20-40 s after take-off (docs/plants.md);
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -115,6 +125,10 @@ class PlantParams:
         estimate's horizontal position error, a critically damped second-order Gauss-Markov
         process (smooth: it moves the reported position a little per step, not in white jumps).
     nav_error_shared : fraction in [0, 1] of both errors' variance common to every vehicle.
+    nav_north_underread_m_s : peak [m/s] by which the estimate's north velocity reads below
+        the truth early in the flight (deterministic; module docstring); 0 = none.
+    nav_north_underread_peak_s : time in the air [s] of that peak.
+    nav_north_underread_order : order n of its shape ``(t / T)^n exp(n (1 - t / T))``.
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -145,6 +159,9 @@ class PlantParams:
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
     nav_error_shared: float = 0.0
+    nav_north_underread_m_s: float = 0.0
+    nav_north_underread_peak_s: float = 30.0
+    nav_north_underread_order: float = 2.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -172,6 +189,9 @@ class PlantParams:
             "nav_position_error_m",
             "nav_position_error_tau_s",
             "nav_error_shared",
+            "nav_north_underread_m_s",
+            "nav_north_underread_peak_s",
+            "nav_north_underread_order",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -184,6 +204,13 @@ class PlantParams:
             raise ValueError(
                 f"PlantParams.nav_error_shared: expected a fraction in [0, 1], got "
                 f"{self.nav_error_shared!r}"
+            )
+        if self.nav_north_underread_m_s != 0 and not (
+            self.nav_north_underread_peak_s > 0 and self.nav_north_underread_order > 0
+        ):
+            raise ValueError(
+                "PlantParams.nav_north_underread_peak_s and nav_north_underread_order: expected "
+                "numbers > 0 with a nav_north_underread_m_s"
             )
         if not math.isfinite(self.climb_bias_m_s2):
             raise ValueError("PlantParams.climb_bias_m_s2: expected a finite number")
@@ -269,6 +296,15 @@ PRESETS: dict[str, PlantParams] = {
         # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
         nav_position_error_m=0.17,
         nav_position_error_tau_s=2.0,
+        # and on top of that zero-mean error, early in every flight, EKF2's north velocity reads
+        # below the truth: mean of 33 vehicle-flights of real SIH (ulogs, vehicle_local_position
+        # against vehicle_local_position_groundtruth) -0.16 / -0.11 / -0.11 / -0.09 m/s over
+        # 20-25 / 25-30 / 30-35 / 35-40 s after take-off, within 0.04 before and after. EKF2's
+        # gyro-bias estimate is about -1 mrad/s on pitch then, so its pitch drifts nose-up and
+        # the accelerometer-bias estimate lags it (docs/notes/px4_ekf_drift.md, docs/plants.md)
+        nav_north_underread_m_s=0.15,
+        nav_north_underread_peak_s=26.5,
+        nav_north_underread_order=18.0,
     ),
 }
 # the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
@@ -389,6 +425,8 @@ class Plant:
         self.nav_v_err = np.zeros((self.p.shape[0], h))  # [m/s], north / east
         self.nav_v_state = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
         self.nav_p_err = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
+        self.nav_v_offset = np.zeros(self.p.shape[0])  # [m/s] deterministic north error (<= 0)
+        self.air_time_s = np.zeros(self.p.shape[0])  # time each row has been given nav_error
         self._nav_cache: dict = {}
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
@@ -503,12 +541,28 @@ class Plant:
             self.p[on, :h] -= 0.5 * (e_old[on] + e_new[on]) * dt_s
             self.nav_v_state = new
             self.nav_v_err = e_new
+        if P.nav_north_underread_m_s != 0 and dt_s > 0:
+            self.air_time_s[on] += dt_s
+            new_off = -P.nav_north_underread_m_s * self.offset_shape(self.air_time_s)
+            old_off = self.nav_v_offset
+            self.v[on, 0] += new_off[on] - old_off[on]
+            self.p[on, 0] -= 0.5 * (old_off[on] + new_off[on]) * dt_s
+            self.nav_v_offset = np.where(on, new_off, old_off)
         std_p, tau_p = P.nav_position_error_m, P.nav_position_error_tau_s
         if std_p > 0 and tau_p > 0 and dt_s > 0:
             x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
             new = self._gm2_advance(rng, x, tau_p, dt_s, rows)
             self.p[:, :h] += std_p * (new[..., 0] - x[..., 0])
             self.nav_p_err = new
+
+    def offset_shape(self, t_air_s: np.ndarray) -> np.ndarray:
+        """``h(t) = (t / T)^n exp(n (1 - t / T))`` of the deterministic north error (0 at
+        take-off, peak 1 at ``T = nav_north_underread_peak_s``, ``n =
+        nav_north_underread_order``)."""
+        P = self.params
+        x = np.maximum(np.asarray(t_air_s, dtype=float), 0.0) / P.nav_north_underread_peak_s
+        n = P.nav_north_underread_order
+        return x**n * np.exp(n * (1.0 - x))
 
     def measure(
         self, rng: np.random.Generator, rows: np.ndarray | list[int] | int | None = None

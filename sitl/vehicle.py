@@ -270,7 +270,12 @@ class Fleet:
                 plant.update_wind(self.rng, P.gust_hold_s)
                 self._gust_age = 0.0
         if (
-            max(pp.nav_velocity_error_m_s, pp.nav_velocity_error_east_m_s, pp.nav_position_error_m)
+            max(
+                pp.nav_velocity_error_m_s,
+                pp.nav_velocity_error_east_m_s,
+                pp.nav_position_error_m,
+                pp.nav_north_underread_m_s,
+            )
             > 0
         ):  # in the air only
             plant.nav_error(self.rng, dt, rows=self.motors_on & ~self.landed)

@@ -138,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         b0 = boot_of_t0(lo / f"vehicle_{i + 1}.tlog", i + 1, t0)
         s = series(ulg, b0)
         print(f"vehicle {i + 1}: {ulg.name}, t0 at boot {b0:.2f} s")
-        print("  window     verr_n mean/rms  verr_e mean/rms  ab_x  ab_y  pitch_err roll_err [mrad]")
+        print(
+            "  window     verr_n mean/rms  verr_e mean/rms  ab_x  ab_y  pitch_err roll_err [mrad]"
+        )
         for w0, w1 in WINDOWS:
             m = (s["t"] >= w0) & (s["t"] < w1)
             vn, ve = s["verr_n"][m], s["verr_e"][m]
