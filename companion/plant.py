@@ -58,12 +58,12 @@ unclipped draw). So per axis
   ``nav_position_error_tau_s``), whose changes move the state's position. A fraction
   ``nav_error_shared`` of each error's variance is common to every vehicle: SIH seeds its sensor
   noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise.
-  On top of that zero-mean error the estimate has a deterministic early north error of the
-  flight: it reads ``nav_north_underread_m_s * h(t_air)`` below the truth, with ``h(t) = (t / T)^n exp(n (1 -
+  On top of that zero-mean error the estimate's north velocity reads below the truth early in
+  the flight, by ``nav_north_underread_m_s * h(t_air)`` with ``h(t) = (t / T)^n exp(n (1 -
   t / T))`` (peak 1 at ``T = nav_north_underread_peak_s``, order ``n =
   nav_north_underread_order``) of each vehicle's time in the air (the time its rows have been
-  given to :meth:`Plant.nav_error`), which moves the state like the random error (velocity by
-  its change, position with the truth). On PX4 SIH it is EKF2's: its gyro-bias estimate
+  given to :meth:`Plant.nav_error`); it moves the state like the random error (the velocity
+  by its change, the position with the truth). On PX4 SIH it is EKF2's: its gyro-bias estimate
   leaves the ground phase about 1 mrad/s off on the pitch axis, so its pitch drifts nose-up in
   the first half minute of flight, the accelerometer-bias estimate follows it with a lag (and
   stops at EKF2_ABL_LIM), and the rest reads as a north acceleration: the reported north

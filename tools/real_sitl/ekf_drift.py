@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"    {np.nanmean(ve):+.3f}/{np.sqrt(np.nanmean(ve**2)):.3f}"
             )
             if "accel_bias_0" in s:
-                line += f"  {np.nanmean(s['accel_bias_0'][m]):+.3f} {np.nanmean(s['accel_bias_1'][m]):+.3f}"
+                bx, by = np.nanmean(s["accel_bias_0"][m]), np.nanmean(s["accel_bias_1"][m])
+                line += f"  {bx:+.3f} {by:+.3f}"
             if "pitch_err" in s:
                 line += (
                     f"  {1e3 * np.nanmean(s['pitch_err'][m]):+.1f}"
