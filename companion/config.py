@@ -91,9 +91,9 @@ class PlantConfig:
     key ``nav_velocity_error`` sets both axes unless ``nav_velocity_error_east`` is given);
     ``nav_position_error_m`` / ``nav_position_error_tau_s`` its smooth position error (not in
     the belief: the companion regulates the estimate); ``nav_error_shared`` the fraction of
-    both errors' variance common to every vehicle; ``nav_north_underread_m_s`` /
-    ``nav_north_underread_peak_s`` / ``nav_north_underread_order`` the estimate's deterministic
-    early north error (peak, its time in the air, the order of its shape)."""
+    both errors' variance common to every vehicle; ``nav_accel_underread_s`` /
+    ``nav_accel_underread_east_s`` / ``nav_accel_underread_tau_s`` the estimate's transient
+    under-read of the true acceleration (north and east gain, kernel scale)."""
 
     preset: str = "ideal"
     delay_s: float = 0.0
@@ -112,9 +112,9 @@ class PlantConfig:
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
     nav_error_shared: float = 0.0
-    nav_north_underread_m_s: float = 0.0
-    nav_north_underread_peak_s: float = 30.0
-    nav_north_underread_order: float = 2.0
+    nav_accel_underread_s: float = 0.0
+    nav_accel_underread_east_s: float = 0.0
+    nav_accel_underread_tau_s: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -697,9 +697,9 @@ _PLANT_KEYS = {  # [plant] key -> (PlantConfig field, is a length, upper bound)
     "nav_position_error": ("nav_position_error_m", True, 1e3),
     "nav_position_error_tau_s": ("nav_position_error_tau_s", False, 1e4),
     "nav_error_shared": ("nav_error_shared", False, 1.0),
-    "nav_north_underread": ("nav_north_underread_m_s", True, 1e3),
-    "nav_north_underread_peak_s": ("nav_north_underread_peak_s", False, 1e4),
-    "nav_north_underread_order": ("nav_north_underread_order", False, 100.0),
+    "nav_accel_underread_s": ("nav_accel_underread_s", False, 1e3),
+    "nav_accel_underread_east_s": ("nav_accel_underread_east_s", False, 1e3),
+    "nav_accel_underread_tau_s": ("nav_accel_underread_tau_s", False, 1e4),
 }
 
 

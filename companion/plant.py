@@ -58,16 +58,16 @@ unclipped draw). So per axis
   ``nav_position_error_tau_s``), whose changes move the state's position. A fraction
   ``nav_error_shared`` of each error's variance is common to every vehicle: SIH seeds its sensor
   noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise.
-  On top of that zero-mean error the estimate's north velocity reads below the truth early in
-  the flight, by ``nav_north_underread_m_s * h(t_air)`` with ``h(t) = (t / T)^n exp(n (1 -
-  t / T))`` (peak 1 at ``T = nav_north_underread_peak_s``, order ``n =
-  nav_north_underread_order``) of each vehicle's time in the air (the time its rows have been
-  given to :meth:`Plant.nav_error`); it moves the state like the random error (the velocity
-  by its change, the position with the truth). On PX4 SIH it is EKF2's: its gyro-bias estimate
-  leaves the ground phase about 1 mrad/s off on the pitch axis, so its pitch drifts nose-up in
-  the first half minute of flight, the accelerometer-bias estimate follows it with a lag (and
-  stops at EKF2_ABL_LIM), and the rest reads as a north acceleration: the reported north
-  velocity runs 0.1 m/s below the truth 20-40 s after take-off (docs/plants.md);
+  On top of that zero-mean error the estimate under-reads each change of velocity for a while:
+  per horizontal axis it is off by ``-K (g * a)(t)``, ``a`` the true acceleration and ``g`` the
+  unit-area Erlang kernel of order 3 and scale ``nav_accel_underread_tau_s`` (three cascaded
+  first-order lags), ``K = nav_accel_underread_s`` north and ``nav_accel_underread_east_s``
+  east. A velocity step dv leaves an error of ``-K g(t) dv`` that peaks ``2 tau`` later at
+  ``-0.27 K dv / tau`` and is gone after about ``8 tau``; it moves the state like the random
+  error (the velocity by its change, the position with the truth). On PX4 SIH it is EKF2's
+  (docs/plants.md, "PX4's state estimate"): after the staging turn north its north velocity
+  reads 0.1 m/s below the truth for 8 s, its pitch estimate being nose-up and its
+  accelerometer-bias estimate not cancelling it;
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -89,6 +89,7 @@ from companion.model import double_integrator, double_integrator_with_lag
 __all__ = ["PlantParams", "Plant", "PRESETS", "preset", "core_matrices"]
 
 STRUCTURES = ("direct", "reference")
+UNDERREAD_ORDER = 3  # cascaded lags of the estimate's acceleration under-read
 SETPOINT_MODES = ("accel", "velocity_ff")
 
 
@@ -125,10 +126,9 @@ class PlantParams:
         estimate's horizontal position error, a critically damped second-order Gauss-Markov
         process (smooth: it moves the reported position a little per step, not in white jumps).
     nav_error_shared : fraction in [0, 1] of both errors' variance common to every vehicle.
-    nav_north_underread_m_s : peak [m/s] by which the estimate's north velocity reads below
-        the truth early in the flight (deterministic; module docstring); 0 = none.
-    nav_north_underread_peak_s : time in the air [s] of that peak.
-    nav_north_underread_order : order n of its shape ``(t / T)^n exp(n (1 - t / T))``.
+    nav_accel_underread_s, nav_accel_underread_east_s : gain K [s] of the estimate's transient
+        under-read of the true acceleration, north and east (module docstring); 0 = none.
+    nav_accel_underread_tau_s : scale [s] of its order-3 Erlang kernel.
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -159,9 +159,9 @@ class PlantParams:
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
     nav_error_shared: float = 0.0
-    nav_north_underread_m_s: float = 0.0
-    nav_north_underread_peak_s: float = 30.0
-    nav_north_underread_order: float = 2.0
+    nav_accel_underread_s: float = 0.0
+    nav_accel_underread_east_s: float = 0.0
+    nav_accel_underread_tau_s: float = 3.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -189,9 +189,9 @@ class PlantParams:
             "nav_position_error_m",
             "nav_position_error_tau_s",
             "nav_error_shared",
-            "nav_north_underread_m_s",
-            "nav_north_underread_peak_s",
-            "nav_north_underread_order",
+            "nav_accel_underread_s",
+            "nav_accel_underread_east_s",
+            "nav_accel_underread_tau_s",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -205,12 +205,13 @@ class PlantParams:
                 f"PlantParams.nav_error_shared: expected a fraction in [0, 1], got "
                 f"{self.nav_error_shared!r}"
             )
-        if self.nav_north_underread_m_s != 0 and not (
-            self.nav_north_underread_peak_s > 0 and self.nav_north_underread_order > 0
+        if (
+            max(self.nav_accel_underread_s, self.nav_accel_underread_east_s) > 0
+            and not self.nav_accel_underread_tau_s > 0
         ):
             raise ValueError(
-                "PlantParams.nav_north_underread_peak_s and nav_north_underread_order: expected "
-                "numbers > 0 with a nav_north_underread_m_s"
+                "PlantParams.nav_accel_underread_tau_s: expected a number > 0 with an "
+                "acceleration under-read"
             )
         if not math.isfinite(self.climb_bias_m_s2):
             raise ValueError("PlantParams.climb_bias_m_s2: expected a finite number")
@@ -296,15 +297,16 @@ PRESETS: dict[str, PlantParams] = {
         # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
         nav_position_error_m=0.17,
         nav_position_error_tau_s=2.0,
-        # and on top of that zero-mean error, early in every flight, EKF2's north velocity reads
-        # below the truth: mean of 33 vehicle-flights of real SIH (ulogs, vehicle_local_position
-        # against vehicle_local_position_groundtruth) -0.16 / -0.11 / -0.11 / -0.09 m/s over
-        # 20-25 / 25-30 / 30-35 / 35-40 s after take-off, within 0.04 before and after. EKF2's
-        # gyro-bias estimate is about -1 mrad/s on pitch then, so its pitch drifts nose-up and
-        # the accelerometer-bias estimate lags it (docs/notes/px4_ekf_drift.md, docs/plants.md)
-        nav_north_underread_m_s=0.15,
-        nav_north_underread_peak_s=26.5,
-        nav_north_underread_order=18.0,
+        # and on top of that zero-mean error EKF2 under-reads each change of velocity for a
+        # while: over 33 vehicle-flights of real SIH (ulogs, vehicle_local_position against
+        # vehicle_local_position_groundtruth, t0 - 30 .. t0 + 55 s) the error is best fitted as
+        # -K (Erlang(3, 3.15 s) * a_true): K = 1.29 s north, 4.51 s east (13 % of each flight's
+        # error variance; the mean time course's RMS 0.065 -> 0.050 m/s north): after the
+        # staging turn north (+1.1 m/s) the estimate reads 0.12 / 0.10 m/s low over t0 .. t0 + 4
+        # / + 8 s, measured -0.125 / -0.100 (docs/notes/px4_ekf_drift.md, docs/plants.md)
+        nav_accel_underread_s=1.29,
+        nav_accel_underread_east_s=4.51,
+        nav_accel_underread_tau_s=3.15,
     ),
 }
 # the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
@@ -425,8 +427,9 @@ class Plant:
         self.nav_v_err = np.zeros((self.p.shape[0], h))  # [m/s], north / east
         self.nav_v_state = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
         self.nav_p_err = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
-        self.nav_v_offset = np.zeros(self.p.shape[0])  # [m/s] deterministic north error (<= 0)
-        self.air_time_s = np.zeros(self.p.shape[0])  # time each row has been given nav_error
+        self.nav_v_offset = np.zeros((self.p.shape[0], h))  # [m/s] the under-read's error
+        self.nav_a_chain = np.zeros((self.p.shape[0], h, UNDERREAD_ORDER))  # its lag states
+        self._v_true_prev = self.v[:, :h].copy()  # true velocity at the last nav_error
         self._nav_cache: dict = {}
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
@@ -541,28 +544,27 @@ class Plant:
             self.p[on, :h] -= 0.5 * (e_old[on] + e_new[on]) * dt_s
             self.nav_v_state = new
             self.nav_v_err = e_new
-        if P.nav_north_underread_m_s != 0 and dt_s > 0:
-            self.air_time_s[on] += dt_s
-            new_off = -P.nav_north_underread_m_s * self.offset_shape(self.air_time_s)
-            old_off = self.nav_v_offset
-            self.v[on, 0] += new_off[on] - old_off[on]
-            self.p[on, 0] -= 0.5 * (old_off[on] + new_off[on]) * dt_s
-            self.nav_v_offset = np.where(on, new_off, old_off)
+        gain = np.array([P.nav_accel_underread_s, P.nav_accel_underread_east_s])[:h]
+        if np.any(gain > 0) and dt_s > 0:
+            v_true = self.v[:, :h] - self.nav_v_err - self.nav_v_offset
+            u = (v_true - self._v_true_prev) / dt_s  # the true acceleration over the last step
+            f = math.exp(-dt_s / P.nav_accel_underread_tau_s)
+            chain = self.nav_a_chain.copy()
+            for q in range(UNDERREAD_ORDER):
+                chain[..., q] = f * chain[..., q] + (1.0 - f) * u
+                u = chain[..., q]
+            old, new = self.nav_v_offset, -gain * chain[..., -1]
+            self.v[on, :h] += new[on] - old[on]
+            self.p[on, :h] -= 0.5 * (old[on] + new[on]) * dt_s
+            self.nav_v_offset = np.where(on[:, None], new, old)
+            self.nav_a_chain = np.where(on[:, None, None], chain, self.nav_a_chain)
+            self._v_true_prev = v_true
         std_p, tau_p = P.nav_position_error_m, P.nav_position_error_tau_s
         if std_p > 0 and tau_p > 0 and dt_s > 0:
             x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
             new = self._gm2_advance(rng, x, tau_p, dt_s, rows)
             self.p[:, :h] += std_p * (new[..., 0] - x[..., 0])
             self.nav_p_err = new
-
-    def offset_shape(self, t_air_s: np.ndarray) -> np.ndarray:
-        """``h(t) = (t / T)^n exp(n (1 - t / T))`` of the deterministic north error (0 at
-        take-off, peak 1 at ``T = nav_north_underread_peak_s``, ``n =
-        nav_north_underread_order``)."""
-        P = self.params
-        x = np.maximum(np.asarray(t_air_s, dtype=float), 0.0) / P.nav_north_underread_peak_s
-        n = P.nav_north_underread_order
-        return x**n * np.exp(n * (1.0 - x))
 
     def measure(
         self, rng: np.random.Generator, rows: np.ndarray | list[int] | int | None = None

@@ -95,9 +95,9 @@ def plant_params_from_scenario(s: Scenario) -> PlantParams:
         "nav_position_error_m",
         "nav_position_error_tau_s",
         "nav_error_shared",
-        "nav_north_underread_m_s",
-        "nav_north_underread_peak_s",
-        "nav_north_underread_order",
+        "nav_accel_underread_s",
+        "nav_accel_underread_east_s",
+        "nav_accel_underread_tau_s",
     )
     name = cfg.preset
     if name == "ideal" and cfg.tau_s > 0:

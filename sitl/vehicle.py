@@ -274,7 +274,8 @@ class Fleet:
                 pp.nav_velocity_error_m_s,
                 pp.nav_velocity_error_east_m_s,
                 pp.nav_position_error_m,
-                pp.nav_north_underread_m_s,
+                pp.nav_accel_underread_s,
+                pp.nav_accel_underread_east_s,
             )
             > 0
         ):  # in the air only
