@@ -297,15 +297,15 @@ PRESETS: dict[str, PlantParams] = {
         # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
         nav_position_error_m=0.17,
         nav_position_error_tau_s=2.0,
-        # and on top of that zero-mean error EKF2 under-reads each change of velocity for a
-        # while: over 33 vehicle-flights of real SIH (ulogs, vehicle_local_position against
-        # vehicle_local_position_groundtruth, t0 - 30 .. t0 + 55 s) the error is best fitted as
-        # -K (Erlang(3, 3.15 s) * a_true): K = 1.29 s north, 4.51 s east (13 % of each flight's
-        # error variance; the mean time course's RMS 0.065 -> 0.050 m/s north): after the
-        # staging turn north (+1.1 m/s) the estimate reads 0.12 / 0.10 m/s low over t0 .. t0 + 4
-        # / + 8 s, measured -0.125 / -0.100 (docs/notes/px4_ekf_drift.md, docs/plants.md)
+        # and on top of that zero-mean error EKF2 under-reads each change of north velocity for
+        # a while: over 33 vehicle-flights of real SIH (ulogs, vehicle_local_position against
+        # vehicle_local_position_groundtruth, t0 - 30 .. t0 + 55 s) the mean north error is
+        # -K (Erlang(3, tau) * mean true acceleration) with K = 1.28 s, tau = 3.14 s (RMS of the
+        # mean 0.065 -> 0.050 m/s; fitted per flight instead: 1.29 s, 3.15 s, 13 % of each
+        # flight's error variance): after the staging turn north (+1.1 m/s) the estimate reads
+        # 0.12 / 0.10 m/s low over t0 .. t0 + 4 / + 8 s, measured -0.125 / -0.100. East shows
+        # no such law in the mean (docs/notes/px4_ekf_drift.md, docs/plants.md)
         nav_accel_underread_s=1.29,
-        nav_accel_underread_east_s=4.51,
         nav_accel_underread_tau_s=3.15,
     ),
 }
