@@ -57,7 +57,17 @@ unclipped draw). So per axis
   error (``nav_position_error_m``, the same kind of process with time constant
   ``nav_position_error_tau_s``), whose changes move the state's position. A fraction
   ``nav_error_shared`` of each error's variance is common to every vehicle: SIH seeds its sensor
-  noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise;
+  noise with a fixed ``srand(1234)``, so instances booted together fly near-identical noise.
+  On top of that zero-mean error the estimate under-reads each change of velocity for a while:
+  per horizontal axis it is off by ``-K (g * a)(t)``, ``a`` the true acceleration and ``g`` the
+  unit-area Erlang kernel of order 3 and scale ``nav_accel_underread_tau_s`` (three cascaded
+  first-order lags), ``K = nav_accel_underread_s`` north and ``nav_accel_underread_east_s``
+  east. A velocity step dv leaves an error of ``-K g(t) dv`` that peaks ``2 tau`` later at
+  ``-0.27 K dv / tau`` and is gone after about ``8 tau``; it moves the state like the random
+  error (the velocity by its change, the position with the truth). On PX4 SIH it is EKF2's
+  (docs/plants.md, "PX4's state estimate"): after the staging turn north its north velocity
+  reads 0.1 m/s below the truth for 8 s, its pitch estimate being nose-up and its
+  accelerometer-bias estimate not cancelling it;
 * altitude hold error: a constant per-vehicle offset of the stack's own altitude hold, magnitude
   uniform in ``alt_hold_error_m = (lo, hi)``, random sign: ``|bias| <= hi``.
 
@@ -79,6 +89,7 @@ from companion.model import double_integrator, double_integrator_with_lag
 __all__ = ["PlantParams", "Plant", "PRESETS", "preset", "core_matrices"]
 
 STRUCTURES = ("direct", "reference")
+UNDERREAD_ORDER = 3  # cascaded lags of the estimate's acceleration under-read
 SETPOINT_MODES = ("accel", "velocity_ff")
 
 
@@ -115,6 +126,9 @@ class PlantParams:
         estimate's horizontal position error, a critically damped second-order Gauss-Markov
         process (smooth: it moves the reported position a little per step, not in white jumps).
     nav_error_shared : fraction in [0, 1] of both errors' variance common to every vehicle.
+    nav_accel_underread_s, nav_accel_underread_east_s : gain K [s] of the estimate's transient
+        under-read of the true acceleration, north and east (module docstring); 0 = none.
+    nav_accel_underread_tau_s : scale [s] of its order-3 Erlang kernel.
     bound_sigma : every random draw is clipped at this many standard deviations.
     setpoint_mode : how the companion commands this stack: "accel" (acceleration-only
         setpoints) or "velocity_ff" (the plan's velocity with its acceleration as feed-forward).
@@ -145,6 +159,9 @@ class PlantParams:
     nav_position_error_m: float = 0.0
     nav_position_error_tau_s: float = 0.0
     nav_error_shared: float = 0.0
+    nav_accel_underread_s: float = 0.0
+    nav_accel_underread_east_s: float = 0.0
+    nav_accel_underread_tau_s: float = 3.0
     bound_sigma: float = 3.0
     setpoint_mode: str = "accel"
 
@@ -172,6 +189,9 @@ class PlantParams:
             "nav_position_error_m",
             "nav_position_error_tau_s",
             "nav_error_shared",
+            "nav_accel_underread_s",
+            "nav_accel_underread_east_s",
+            "nav_accel_underread_tau_s",
         ):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
@@ -184,6 +204,14 @@ class PlantParams:
             raise ValueError(
                 f"PlantParams.nav_error_shared: expected a fraction in [0, 1], got "
                 f"{self.nav_error_shared!r}"
+            )
+        if (
+            max(self.nav_accel_underread_s, self.nav_accel_underread_east_s) > 0
+            and not self.nav_accel_underread_tau_s > 0
+        ):
+            raise ValueError(
+                "PlantParams.nav_accel_underread_tau_s: expected a number > 0 with an "
+                "acceleration under-read"
             )
         if not math.isfinite(self.climb_bias_m_s2):
             raise ValueError("PlantParams.climb_bias_m_s2: expected a finite number")
@@ -269,6 +297,16 @@ PRESETS: dict[str, PlantParams] = {
         # second-order process of 0.17 m and 2 s has 0.91 / 0.74 / 0.29 and 0.017 m
         nav_position_error_m=0.17,
         nav_position_error_tau_s=2.0,
+        # and on top of that zero-mean error EKF2 under-reads each change of north velocity for
+        # a while: over 33 vehicle-flights of real SIH (ulogs, vehicle_local_position against
+        # vehicle_local_position_groundtruth, t0 - 30 .. t0 + 55 s) the mean north error is
+        # -K (Erlang(3, tau) * mean true acceleration) with K = 1.28 s, tau = 3.14 s (RMS of the
+        # mean 0.065 -> 0.050 m/s; fitted per flight instead: 1.29 s, 3.15 s, 13 % of each
+        # flight's error variance): after the staging turn north (+1.1 m/s) the estimate reads
+        # 0.12 / 0.10 m/s low over t0 .. t0 + 4 / + 8 s, measured -0.125 / -0.100. East shows
+        # no such law in the mean (docs/notes/px4_ekf_drift.md, docs/plants.md)
+        nav_accel_underread_s=1.29,
+        nav_accel_underread_tau_s=3.15,
     ),
 }
 # the same airframe and stack, flown with velocity + acceleration feed-forward setpoints
@@ -389,6 +427,9 @@ class Plant:
         self.nav_v_err = np.zeros((self.p.shape[0], h))  # [m/s], north / east
         self.nav_v_state = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
         self.nav_p_err = np.zeros((self.p.shape[0], h, 2))  # (e, e') in units of std
+        self.nav_v_offset = np.zeros((self.p.shape[0], h))  # [m/s] the under-read's error
+        self.nav_a_chain = np.zeros((self.p.shape[0], h, UNDERREAD_ORDER))  # its lag states
+        self._v_true_prev = self.v[:, :h].copy()  # true velocity at the last nav_error
         self._nav_cache: dict = {}
         self.u = np.zeros_like(self.p)
         self.dt_s = float(dt_s)
@@ -503,6 +544,21 @@ class Plant:
             self.p[on, :h] -= 0.5 * (e_old[on] + e_new[on]) * dt_s
             self.nav_v_state = new
             self.nav_v_err = e_new
+        gain = np.array([P.nav_accel_underread_s, P.nav_accel_underread_east_s])[:h]
+        if np.any(gain > 0) and dt_s > 0:
+            v_true = self.v[:, :h] - self.nav_v_err - self.nav_v_offset
+            u = (v_true - self._v_true_prev) / dt_s  # the true acceleration over the last step
+            f = math.exp(-dt_s / P.nav_accel_underread_tau_s)
+            chain = self.nav_a_chain.copy()
+            for q in range(UNDERREAD_ORDER):
+                chain[..., q] = f * chain[..., q] + (1.0 - f) * u
+                u = chain[..., q]
+            old, new = self.nav_v_offset, -gain * chain[..., -1]
+            self.v[on, :h] += new[on] - old[on]
+            self.p[on, :h] -= 0.5 * (old[on] + new[on]) * dt_s
+            self.nav_v_offset = np.where(on[:, None], new, old)
+            self.nav_a_chain = np.where(on[:, None, None], chain, self.nav_a_chain)
+            self._v_true_prev = v_true
         std_p, tau_p = P.nav_position_error_m, P.nav_position_error_tau_s
         if std_p > 0 and tau_p > 0 and dt_s > 0:
             x = self.nav_p_err  # (nv, h, 2): (e, e') per axis, in units of std
