@@ -83,14 +83,17 @@ def _world(flavour: str, plant: str | None):
         kw["tau_s"] = 0.1
     else:
         # the stack's estimate error is random (the log holds the real flight's own draw of
-        # it): a step replay compares the deterministic response; the estimate error is held
-        # against team flights (docs/plants.md, tests/test_plant.py)
+        # it) or, for EKF2's under-read, a law fitted on the mean of 33 team flights: a step
+        # replay compares the stack's response; the estimate error is held against team
+        # flights (docs/plants.md, tests/test_plant.py, tests/test_px4_early_drift.py)
         name = plant or FLAVOUR_PLANT[flavour]
         kw["plant"] = preset(
             name,
             nav_velocity_error_m_s=0.0,
             nav_velocity_error_east_m_s=0.0,
             nav_position_error_m=0.0,
+            nav_accel_underread_s=0.0,
+            nav_accel_underread_east_s=0.0,
         )
     return World(scenario, flavour, base_port=free_port_range(1, stride), n_vehicles=1, **kw)
 
