@@ -153,3 +153,34 @@ def test_the_stacks_estimate_error_reaches_the_belief_and_widens_the_tube():
         d2["plant"][key] = bad
         with pytest.raises(ConfigError, match=rf"x\.toml.*plant\.{key}"):
             parse_scenario(d2, "x.toml")
+
+
+def test_the_estimates_under_read_comes_with_the_px4_presets_and_is_checked():
+    """EKF2's transient under-read (docs/plants.md): in both px4 presets north only, in seconds
+    (no unit conversion), overridable per key, a bad value names the file and the key, and the
+    plant that sim and the emulator fly carries it."""
+    from companion.team import plant_params_from_scenario
+
+    d = _doc()
+    assert parse_scenario(d, "x.toml").plant.nav_accel_underread_s == 0.0  # ideal: none
+    for name in ("px4-sih-accel", "px4-sih-velff"):
+        d["plant"] = {"preset": name}
+        pl = parse_scenario(d, "x.toml").plant
+        assert pl.nav_accel_underread_s == pytest.approx(1.29)
+        assert pl.nav_accel_underread_east_s == 0.0
+        assert pl.nav_accel_underread_tau_s == pytest.approx(3.15)
+    d["plant"] = {"preset": "px4-sih-velff", "nav_accel_underread_s": 0.5}
+    d["plant"]["nav_accel_underread_tau_s"] = 2.0
+    s = parse_scenario(d, "x.toml")
+    pp = plant_params_from_scenario(s)
+    assert (pp.nav_accel_underread_s, pp.nav_accel_underread_tau_s) == (0.5, 2.0)
+    for key, bad in (("nav_accel_underread_s", -1.0), ("nav_accel_underread_east_s", "x")):
+        d2 = copy.deepcopy(d)
+        d2["plant"][key] = bad
+        with pytest.raises(ConfigError, match=rf"x\.toml.*plant\.{key}"):
+            parse_scenario(d2, "x.toml")
+    d["plant"]["nav_accel_underread_tau_s"] = 0.0  # a gain needs a kernel: refused on load
+    with pytest.raises(ConfigError, match=r"x\.toml.*plant\.nav_accel_underread_tau_s.*> 0"):
+        parse_scenario(d, "x.toml")
+    d["plant"]["nav_accel_underread_s"] = 0.0  # no gain: a zero scale is harmless
+    assert parse_scenario(d, "x.toml").plant.nav_accel_underread_tau_s == 0.0
