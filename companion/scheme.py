@@ -337,6 +337,31 @@ class VehicleScheme:
         n = self.n_axes
         return bool(np.max(np.abs(x[:n] - p.x[:n])) < 2.0 * self.params.zone_half_width_m)
 
+    def _apart(self, x: np.ndarray, peers: Sequence[PeerInfo]) -> np.ndarray | None:
+        """An aim (n_axes,) that takes this nominal vehicle out of the zones of the neighbours in
+        emergency that it overlaps (rule 12, the mirror of :meth:`_tangled`), or None.
+
+        Rule 11 lets the nominal one of an overlapping pair box the other at the current
+        separation, but the other's P_j(t) keeps it by (16a), infeasible until the two are
+        2 hw apart, so only the nominal one can end the overlap. With its slot beyond the
+        others the 1-norm cost gives it no reason to move away, and it stood still, feasible,
+        while four neighbours stood in emergency round it (6-vehicle run 142). The aim is the
+        own position moved, for each such neighbour, along the axis on which the two are
+        already farthest apart, away from it, by what is missing to 2 hw (plus the obstacle
+        margin). Only the aim changes: every constraint of P_i(t) is as before."""
+        if self.mode is not Mode.NOMINAL:
+            return None
+        n = self.n_axes
+        need = 2.0 * self.params.zone_half_width_m + self.params.obstacle_margin_m
+        shift = np.zeros(n)
+        for p in self._fresh(peers):
+            if not (p.emergency and self._tangled(x, p)):
+                continue
+            d = x[:n] - p.x[:n]
+            a = int(np.argmax(np.abs(d)))
+            shift[a] += (1.0 if d[a] >= 0 else -1.0) * max(need - abs(d[a]), 0.0)
+        return None if not np.any(shift) else x[:n] + shift
+
     def project_velocity(self, v: np.ndarray) -> np.ndarray:
         """``v`` (n_axes,) scaled onto Xi_v when outside it by at most ``xi_v_tolerance``."""
         H, h = self.design.xi_v.H, self.design.xi_v.h
@@ -536,12 +561,15 @@ class VehicleScheme:
             directive = self.recovery.update(t_s, x[:n], fresh)
             if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 return self._hold(t_s, x, directive, ())
+        wp = None if directive is None else directive.waypoint_m
+        if wp is None:
+            wp = self._apart(x, peers)
         inp, nbrs, stale = self.local_input(
             t_s,
             x,
             peers,
             holders=() if directive is None else directive.holders,
-            waypoint_m=None if directive is None else directive.waypoint_m,
+            waypoint_m=wp,
         )
         nb_ids = inp.neighbour_ids
 
@@ -560,7 +588,7 @@ class VehicleScheme:
         warm = self._prev if nb_ids == self._prev_neighbours else None
 
         # 2)-4) solve; feasible -> nominal, anything else -> emergency
-        res = self._cache_for(directive).solve(inp, warm_start=warm)
+        res = self._cache_for(directive, wp).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -618,16 +646,19 @@ class VehicleScheme:
         x_plan = xh
         if self.mode is Mode.NOMINAL and z is not None:
             x_plan = self._into_tube(z, xh)
+        wp = None if directive is None else directive.waypoint_m
+        if wp is None:
+            wp = self._apart(x_plan, peers)
         inp, nbrs, stale = self.local_input(
             t_s,
             x_plan,
             peers,
             holders=() if directive is None else directive.holders,
-            waypoint_m=None if directive is None else directive.waypoint_m,
+            waypoint_m=wp,
         )
         nb_ids = inp.neighbour_ids
         warm = self._prev if nb_ids == self._prev_neighbours else None
-        res = self._cache_for(directive).solve(inp, warm_start=warm)
+        res = self._cache_for(directive, wp).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -652,7 +683,7 @@ class VehicleScheme:
             t_s, u, reason, res, nxt[:n], stale, directive, np.array(nxt, dtype=float)
         )
 
-    def _cache_for(self, directive) -> LocalProblemCache:
+    def _cache_for(self, directive, waypoint: np.ndarray | None = None) -> LocalProblemCache:
         """The models to solve this step's P_i(t) with: the scheme's own, or, while a recovery
         waypoint re-aims P_i(t), the same problem without formation keeping.
 
@@ -664,7 +695,7 @@ class VehicleScheme:
         flew away from their slots at full speed for 20 s. A vehicle that leaves the formation
         to go round has no formation to keep: only its own aim and the neighbours' (whose
         predictions still aim at their slots) remain. Every constraint is unchanged."""
-        if directive is None or directive.waypoint_m is None:
+        if waypoint is None and (directive is None or directive.waypoint_m is None):
             return self.cache
         if self._detour_cache is None:
             self._detour_cache = LocalProblemCache(replace(self.params, w_formation_keeping=0.0))

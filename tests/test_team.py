@@ -196,6 +196,47 @@ def test_a_tangled_pair_separates_and_reaches_its_slots_by_the_scheme_alone():
     assert min_pair_distance(run) > s.protection.collision_distance_m
 
 
+def _pair_in_a_column():
+    """The tangled pair of :func:`_tangled_pair`, but both slots beyond vehicle 2: vehicle 1's
+    way to its slot leads through vehicle 2's zone."""
+    _, d = _tangled_pair()
+    s = build([[0.0, 0.0], [d, 0.0]], [[d + 10.0, 0.0], [d + 20.0, 0.0]], duration_s=40.0)
+    return s, d
+
+
+def test_a_nominal_vehicle_inside_an_emergency_neighbours_zone_moves_apart_first():
+    # rule 12 (docs/LIVENESS.md): the nominal one of an overlapping pair boxes the other (rule
+    # 11), but the other keeps (16a) and waits until the two are 2 hw apart; with its slot
+    # beyond the other, the 1-norm cost gave the nominal one no reason to move away, and it
+    # stood still, feasible, for ever (6-vehicle run 142: a nominal vehicle inside a tangle of
+    # four in emergency, 60 s). Its aim now takes it out of the zone first.
+    s, d = _pair_in_a_column()
+    one = VehicleScheme(s, 0)
+    two_hw = 2 * one.params.zone_half_width_m
+    x2 = np.array([d, 0.0, 0.0, 0.0])
+    em2 = PeerInfo(id=2, x=x2, emergency=True, r_e_pos_m=x2[:2])
+    x1, gaps = np.zeros(4), []
+    for k in range(25):  # 5 s
+        r = one.step(0.2 * k, x1, [em2])
+        assert r.mode is Mode.NOMINAL
+        gap = np.max(np.abs(r.plan.states_self[:, :2] - x2[:2]), axis=1)
+        now = float(np.max(np.abs(x1[:2] - x2[:2])))
+        assert np.all(gap >= min(now, two_hw) - 1e-2)  # never closer than now, or 2 hw (rule 11)
+        x1 = np.array(r.plan.states_self[1], dtype=float)
+        gaps.append(float(np.max(np.abs(x1[:2] - x2[:2]))))
+    assert max(gaps) >= two_hw, gaps  # out of the zone: the other's (16a) can hold again
+
+
+def test_a_pair_in_a_column_untangles_and_reaches_its_slots_by_the_scheme_alone():
+    s, _ = _pair_in_a_column()
+    s = replace(s, rhc=replace(s.rhc, deadlock_recovery=False))
+    run = run_team(s)
+    assert run.mode[0].tolist() == [1, 1]
+    summ = summarize(run)
+    assert summ["time_to_formation_s"] is not None, final_slot_errors(run)
+    assert min_pair_distance(run) > s.protection.collision_distance_m
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_team_run_is_deterministic_for_a_seed(seed):
     s = build(
