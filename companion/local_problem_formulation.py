@@ -565,7 +565,12 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
             L_use = Lc
         else:
             L_use = L
-        impossible = U < c_impossible
+        # impossible only when even the best reachable value misses c by more than the LP's own
+        # feasibility tolerance: a plan that brakes at the limit onto a face puts the next
+        # step's shifted plan exactly at U = c, and an exact comparison called that (only)
+        # side impossible by a rounding error (U - c = -5e-15; 6-vehicle liveness run 129: an
+        # infeasible P_i(t) and a 6 s emergency stop on the margin of a box)
+        impossible = U < c_impossible - _FEAS_TOL
         guaranteed = L >= c_req
         if not p.prune:
             impossible = np.zeros_like(impossible)

@@ -134,3 +134,34 @@ def test_the_scenario_switches_the_terminal_set():
     assert on.rhc.terminal_set and not off.rhc.terminal_set
     assert local_params(on, design_sets(on)).terminal_set
     assert not local_params(off, design_sets(off)).terminal_set
+
+
+def _braking_onto_face_states(p, face: float, count: int) -> list[np.ndarray]:
+    """States flying north at the south face of an obstacle's margin from exactly as far as
+    braking at the nominal limit takes (the last point a plan of P_i(t) can reach, and where
+    the shifted plan of a vehicle that braked onto the face is one period later), at speeds
+    that stop within the horizon (so the terminal set's own clearance does not decide)."""
+    a, T = p.a_nominal_m_s2, p.model.period_s
+    out = []
+    for v0 in np.linspace(0.3, 0.9 * p.horizon * a * T, count):
+        pos, v, reach = 0.0, v0, 0.0
+        while v > 0.0:  # the farthest point north of the braking at -a: where v crosses 0
+            pos, v = pos + T * v - 0.5 * a * T * T, v - a * T
+            reach = max(reach, pos)
+        out.append(np.array([face - reach, 0.3 * v0 - 0.2, v0, 0.0]))
+    return out
+
+
+def test_a_state_that_can_just_brake_before_a_face_is_feasible():
+    """The face is reached exactly (up to rounding) by the braking at the limit. Its side is
+    the only one at the steps where the vehicle is within the box's width, so a pruning that
+    compared the reachable extreme with the face exactly declared P_i(t) infeasible whenever
+    the rounding fell short (61 of these 200 states; 6-vehicle liveness run 129 at 16.8 s: a
+    6 s emergency stop that cost the run its formation by 90 s)."""
+    p, _, cache = _setup()
+    face = BOX[0, 0, 0] - p.obstacle_margin_m
+    states = _braking_onto_face_states(p, face, 200)
+    infeasible = [
+        x.round(4).tolist() for x in states if not cache.solve(_input(p, x, BOX)).feasible
+    ]
+    assert infeasible == []
