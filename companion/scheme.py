@@ -561,9 +561,7 @@ class VehicleScheme:
             directive = self.recovery.update(t_s, x[:n], fresh)
             if directive.kind is Directive.HOLD and directive.hold_pos_m is not None:
                 return self._hold(t_s, x, directive, ())
-        wp = None if directive is None else directive.waypoint_m
-        if wp is None:
-            wp = self._apart(x, peers)
+        wp = self._waypoint(directive, x, peers)
         inp, nbrs, stale = self.local_input(
             t_s,
             x,
@@ -588,7 +586,7 @@ class VehicleScheme:
         warm = self._prev if nb_ids == self._prev_neighbours else None
 
         # 2)-4) solve; feasible -> nominal, anything else -> emergency
-        res = self._cache_for(directive, wp).solve(inp, warm_start=warm)
+        res = self._cache_for(wp).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -646,9 +644,7 @@ class VehicleScheme:
         x_plan = xh
         if self.mode is Mode.NOMINAL and z is not None:
             x_plan = self._into_tube(z, xh)
-        wp = None if directive is None else directive.waypoint_m
-        if wp is None:
-            wp = self._apart(x_plan, peers)
+        wp = self._waypoint(directive, x_plan, peers)
         inp, nbrs, stale = self.local_input(
             t_s,
             x_plan,
@@ -658,7 +654,7 @@ class VehicleScheme:
         )
         nb_ids = inp.neighbour_ids
         warm = self._prev if nb_ids == self._prev_neighbours else None
-        res = self._cache_for(directive, wp).solve(inp, warm_start=warm)
+        res = self._cache_for(wp).solve(inp, warm_start=warm)
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -683,7 +679,13 @@ class VehicleScheme:
             t_s, u, reason, res, nxt[:n], stale, directive, np.array(nxt, dtype=float)
         )
 
-    def _cache_for(self, directive, waypoint: np.ndarray | None = None) -> LocalProblemCache:
+    def _waypoint(self, directive, x: np.ndarray, peers: Sequence[PeerInfo]) -> np.ndarray | None:
+        """This step's aim (n_axes,) of P_i(t) other than the slot, or None: the recovery's
+        waypoint, else rule 12's way apart (:meth:`_apart`)."""
+        wp = None if directive is None else directive.waypoint_m
+        return wp if wp is not None else self._apart(x, peers)
+
+    def _cache_for(self, waypoint: np.ndarray | None) -> LocalProblemCache:
         """The models to solve this step's P_i(t) with: the scheme's own, or, while a recovery
         waypoint re-aims P_i(t), the same problem without formation keeping.
 
@@ -695,7 +697,7 @@ class VehicleScheme:
         flew away from their slots at full speed for 20 s. A vehicle that leaves the formation
         to go round has no formation to keep: only its own aim and the neighbours' (whose
         predictions still aim at their slots) remain. Every constraint is unchanged."""
-        if waypoint is None and (directive is None or directive.waypoint_m is None):
+        if waypoint is None:
             return self.cache
         if self._detour_cache is None:
             self._detour_cache = LocalProblemCache(replace(self.params, w_formation_keeping=0.0))

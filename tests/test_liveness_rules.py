@@ -185,8 +185,10 @@ def test_a_detour_solves_p_i_without_formation_keeping():
     vs = VehicleScheme(s, 0)
     plain = RecoveryDirective(Directive.NORMAL)
     detour = RecoveryDirective(Directive.NORMAL, waypoint_m=np.zeros(2))
-    assert vs._cache_for(plain) is vs.cache and vs._cache_for(None) is vs.cache
-    c = vs._cache_for(detour)
+    x = np.zeros(4)
+    assert vs._waypoint(plain, x, []) is None and vs._waypoint(None, x, []) is None
+    assert vs._cache_for(vs._waypoint(plain, x, [])) is vs.cache
+    c = vs._cache_for(vs._waypoint(detour, x, []))
     assert c is not vs.cache and c.params.w_formation_keeping == 0.0
     assert vs.cache.params.w_formation_keeping == s.rhc.w_formation_keeping > 0
     # every other parameter (constraints, other weights) is the scheme's own
