@@ -553,12 +553,8 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
         eps_cols=None,
         eps_rows=None,
         step0=0,
-        predictions_only=None,
     ):
-        """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M.
-        ``predictions_only`` (m,) bool: disjunctions that constrain only neighbours'
-        predictions (their obstacle rows, (16b)); a step of one where no side is reachable
-        is not imposed (:func:`build_data`)."""
+        """L, U: (m, N, ns) lower/upper values of the side expression; pruning and big-M."""
         nonlocal n_free, n_groups
         if not p.reachable_big_m:
             span = (ghi - glo)[sides_a]
@@ -594,23 +590,6 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
             row_ub[sum_rows] = 1.0
         else:
             row_lb[sum_rows] = 1.0
-        if predictions_only is not None and p.prune:
-            # A neighbour's prediction that no reachable input keeps clear of an obstacle or of
-            # another neighbour at step k (from the state vehicle i knows: late or dead-reckoned
-            # peers, the received rounding) made P_i(t) infeasible, and vehicle i stopped, for
-            # a conflict between others (the lossy-link rung: vehicle 1 at 0.6 s, 7.6 m from
-            # vehicle 2, because 2, heard one period late, could not clear a tower). Those rows
-            # only shape i's predictions: i's own rows (16a) against every neighbour and its
-            # obstacle rows are kept, and they are what its safety rests on (the zones allow
-            # any prediction error, companion/sets.protection_zone). So such a step is left
-            # out; the neighbour's own P_j(t) keeps its own rows. An instance that is feasible
-            # with the step is unchanged (it could not have been feasible with it otherwise).
-            dead = impossible.all(axis=2) & np.asarray(predictions_only)[:, None]
-            if dead.any():
-                row_lb[sum_rows[dead]] = 0.0
-                row_ub[sum_rows[dead]] = 0.0
-                if eps_cols is not None:
-                    col_ub[eps_cols[dead]] = 0.0
         # impossible sides: b = 0, row off
         col_ub[bcols[impossible]] = 0.0
         # guaranteed pair/steps: fix one guaranteed side to 1 (preferred if possible)
@@ -695,7 +674,6 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 None if pref is None else pref[act],
                 st.EPS[act],
                 st.R_pair_eps[act],
-                predictions_only=vv[act] > 0,
             )
         off = np.flatnonzero(both_em)
         if len(off):  # two emergency neighbours: nothing to decide
@@ -731,7 +709,6 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
                 st.R_obs_sum[nom].reshape(shape[:2]),
                 None,
                 None,
-                predictions_only=np.repeat(nom > 0, no),
             )
     if st.term is not None and not relax:
         _terminal_data(st, d["obstacles"], p, traj_lo[0, N], traj_hi[0, N], place)
