@@ -51,8 +51,10 @@ Formulation (the only place where each constraint family lives is
   under the input box and the speed box (exact for the double integrator: greedy
   max/min acceleration clipped by the speed box, :func:`reachable_intervals`); emergency
   neighbours have degenerate intervals. ``M_s = c - L_s`` is therefore the smallest valid M.
-* Pruning: with the upper value ``U_s``: a side with ``U_s < 2 hw`` (``< c`` for obstacles) is
-  impossible: ``b_s`` fixed to 0 and its row switched off; if some side has ``L_s >= c`` the
+* Pruning: with the upper value ``U_s``: a side whose ``U_s`` falls short of ``2 hw`` (of ``c``
+  for obstacles) by more than HiGHS's primal feasibility tolerance 1e-7 is impossible (a plan
+  braked onto a face leaves the next step's shifted plan exactly at ``U_s = c``, where rounding
+  must not decide): ``b_s`` fixed to 0 and its row switched off; if some side has ``L_s >= c`` the
   pair/step is guaranteed: one such side (the right-of-way one if possible) is fixed to 1, the
   others to 0, ``eps`` to 0, the rows switched off. Only the rest are free binaries.
 * Slack rows (``eps_strengthening``), one per pair/step with a free side that its reach can
