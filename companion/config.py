@@ -736,11 +736,12 @@ def _parse_plant(
     values.update(legacy)
     values.update(given)
     gains = tuple(values.get(f"nav_accel_underread{a}_s", 0.0) for a in ("", "_east"))
-    if max(gains) > 0 and not values.get("nav_accel_underread_tau_s", 3.0) > 0:
+    tau = values.get("nav_accel_underread_tau_s", PlantConfig.nav_accel_underread_tau_s)
+    if max(gains) > 0 and not tau > 0:
         raise ConfigError(
             f"{src}: plant.nav_accel_underread_tau_s: expected a number > 0 with an "
             f"acceleration under-read (nav_accel_underread_s {gains[0]:g}, _east_s "
-            f"{gains[1]:g}), got {values['nav_accel_underread_tau_s']!r}"
+            f"{gains[1]:g}), got {tau!r}"
         )
     return PlantConfig(preset=preset, **values)
 
