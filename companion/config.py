@@ -45,6 +45,7 @@ __all__ = [
 ]
 
 FT = 0.3048  # [m per ft], exact
+STOP_LEAD_MAX_S = 2.0  # [model] stop_lead_s's upper bound (companion.robust_design)
 _LENGTH_UNITS = {"m": 1.0, "ft": FT}
 
 # The embedded default config (the paper's Section VI) ships inside the package's data dir so that
@@ -143,6 +144,9 @@ class BeliefConfig:
     # sent (companion/setpoints.py); the rest of the belief is the stack *with* it
     drag_ff_per_s: float = 0.0
     drag_ff_quad_per_m: float = 0.0
+    # the emergency stop's reference ahead of the vehicle, r_e = p + lead v [s]; None: derived
+    # (companion.robust_design.choose_stop_lead; the paper's design keeps 0)
+    stop_lead_s: float | None = None
 
     @property
     def ideal(self) -> bool:
@@ -481,6 +485,7 @@ def parse_scenario(data: dict, src: str = "<config>") -> Scenario:
         "nav_velocity_error_m_s": _scaled(r.number("nav_velocity_error", None, nonneg=True), L),
         "nav_velocity_error_tau_s": r.number("nav_velocity_error_tau_s", None, nonneg=True),
         "kappa_sigma": r.number("kappa_sigma", 3.0, positive=True, at_most=10.0),
+        "stop_lead_s": r.number("stop_lead_s", None, nonneg=True, at_most=STOP_LEAD_MAX_S),
         "drag_ff_per_s": r.number("drag_feedforward", None, nonneg=True, at_most=100.0),
         "drag_ff_quad_per_m": _scaled(
             r.number("drag_feedforward_quad", None, nonneg=True, at_most=100.0), 1.0 / L
@@ -783,7 +788,11 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     "ideal"; any key given in [model] overrides."""
     name = raw["plant"]
     presets = plant_presets()
-    fields = [f for f in BeliefConfig.__dataclass_fields__ if f not in ("plant", "kappa_sigma")]
+    fields = [
+        f
+        for f in BeliefConfig.__dataclass_fields__
+        if f not in ("plant", "kappa_sigma", "stop_lead_s")
+    ]
     if name == "same":
         base = {f: getattr(plant, f, 0.0) for f in fields}  # a plant has no feed-forward
         base["nav_velocity_error_m_s"] = max(
@@ -807,7 +816,9 @@ def _parse_belief(src: str, raw: dict, plant: PlantConfig) -> BeliefConfig:
     for f in fields:
         if raw.get(f) is not None:
             base[f] = raw[f]
-    return BeliefConfig(plant=name, kappa_sigma=raw["kappa_sigma"], **base)
+    return BeliefConfig(
+        plant=name, kappa_sigma=raw["kappa_sigma"], stop_lead_s=raw["stop_lead_s"], **base
+    )
 
 
 def _check_start_geometry(s: Scenario) -> None:

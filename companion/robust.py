@@ -547,6 +547,9 @@ class RobustXi:
     v_max_true_m_s: float
     extra_bounds: np.ndarray
     position_offset_m: float
+    # stationary covariance (2, 2) of the estimate's (position, velocity) error: the offset of
+    # a stop reference placed ahead of the estimate (companion.robust_design, stop lead)
+    estimate_cov_pv: np.ndarray | None = None
 
 
 def robust_xi(
@@ -613,7 +616,8 @@ def robust_xi(
         )
     with np.errstate(divide="ignore"):
         vmax = float(np.min(np.where(gv > 0, slack / np.where(gv > 0, gv, 1.0), np.inf)))
-    return RobustXi(G, Kf, vmax, ext, off)
+    iv = [D + ax.P, D + ax.V]
+    return RobustXi(G, Kf, vmax, ext, off, X0[np.ix_(iv, iv)].copy())
 
 
 @dataclass(frozen=True)

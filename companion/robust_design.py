@@ -25,14 +25,15 @@ unchanged, bit for bit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import linprog
 
-from companion.config import Scenario
+from companion.config import STOP_LEAD_MAX_S, Scenario
 from companion.emergency import lqr_gain
 from companion.estimator import FilterDesign, design_filter
+from companion.local_problem_types import LocalInput, LocalResult
 from companion.model import LinearModel
 from companion.robust import (
     AxisModel,
@@ -84,10 +85,74 @@ class RobustDesign:
     obstacle_margin_m: float
     v_max_true_m_s: float
     peer_extra_effect_m: float = 0.0
+    # the stop reference's lead [s]: r_e = p_hat + lead v_hat (choose_stop_lead); P_i(t) plans
+    # in coordinates whose position is that stop point (stop_map)
+    stop_lead_s: float = 0.0
 
     @property
     def n_axes(self) -> int:
         return self.model.n_axes
+
+    @property
+    def stop_map(self) -> np.ndarray:
+        """M (nx, nx): belief state -> P_i(t)'s coordinates, each position replaced by the
+        stop point ``p + lead v`` (velocities and further states unchanged)."""
+        nx, n = self.model.n_states, self.n_axes
+        M = np.eye(nx)
+        M[np.arange(n), n + np.arange(n)] = self.stop_lead_s
+        return M
+
+    @property
+    def plan_model(self) -> LinearModel:
+        """The belief model in stop-point coordinates, ``(M A M^-1, M B)``."""
+        if self.stop_lead_s == 0.0:
+            return self.model
+        M = self.stop_map
+        Mi = np.linalg.inv(M)
+        m = self.model
+        return LinearModel(M @ m.A @ Mi, M @ m.B, m.period_s, m.n_axes, name=m.name + "_stop")
+
+    def plan_input(self, inp: LocalInput) -> LocalInput:
+        """``inp`` (belief coordinates) in P_i(t)'s stop-point coordinates: states through
+        ``M``, the spread of a late neighbour's box through ``|M|``, and each reference point
+        moved by the lead times the reference's own velocity (so that a formation flying at
+        the reference speed keeps its slots). Emergency references already are stop points."""
+        if self.stop_lead_s == 0.0:
+            return inp
+        M = self.stop_map
+        ref = np.asarray(inp.reference_m, dtype=float)
+        if len(ref) > 1:
+            vel = np.diff(ref, axis=0) / self.model.period_s
+            vel = np.vstack([vel, vel[-1:]])
+        else:
+            vel = np.asarray(inp.reference_velocity_m_s, dtype=float)[None, :]
+        sp = inp.neighbour_x0_spread
+        return replace(
+            inp,
+            x_self=M @ inp.x_self,
+            x_neighbours=inp.x_neighbours @ M.T,
+            neighbour_x0_spread=None if sp is None else sp @ np.abs(M).T,
+            reference_m=ref + self.stop_lead_s * vel,
+        )
+
+    def physical_result(self, res: LocalResult) -> LocalResult:
+        """A plan of P_i(t) back in belief coordinates (positions, not stop points)."""
+        if self.stop_lead_s == 0.0 or res.states_self is None:
+            return res
+        Mi = np.linalg.inv(self.stop_map)
+        nb = res.states_neighbours
+        return replace(
+            res,
+            states_self=res.states_self @ Mi.T,
+            states_neighbours=None if nb is None else nb @ Mi.T,
+        )
+
+    @property
+    def K_plan(self) -> np.ndarray:
+        """The emergency gain on stop-point coordinates, ``K M^-1`` (n, nx)."""
+        if self.stop_lead_s == 0.0:
+            return self.K_emergency
+        return self.K_emergency @ np.linalg.inv(self.stop_map)
 
     @property
     def xi_H(self) -> np.ndarray:
@@ -203,6 +268,7 @@ class RobustDesign:
                 "obstacle_margin_m": self.obstacle_margin_m,
             },
             "peer_extra_effect_m": self.peer_extra_effect_m,
+            "stop_lead_s": self.stop_lead_s,
         }
 
 
@@ -224,6 +290,53 @@ def _expand_rows(Gax: np.ndarray, n: int, D: int) -> np.ndarray:
         for s in range(D - 1):
             H[a * r : (a + 1) * r, s * n + a] = Gax[:, s]
     return H
+
+
+LEAD_GRID_S = 0.05  # the stop lead's resolution
+LEAD_MAX_S = STOP_LEAD_MAX_S
+# how much slower than the undisturbed design's a robust team may catch up with its formation
+# (issue 10: formation within 1.3 x the ideal plant's time)
+CATCH_UP_RATIO = 1.3
+
+
+def choose_stop_lead(s: Scenario, design: SetsDesign, rows_for, zone_for) -> float:
+    """The stop reference's lead [s] (docs/ROBUST.md, "A stop point ahead").
+
+    A lead buys nominal speed with room: the stop may end up to ``lead v`` farther along, so
+    zones grow and a vehicle needs more room before obstacles. So the lead is the smallest (on
+    a 0.05 s grid) whose nominal speed at rest lets the team catch up with its formation at
+    least ``1 / CATCH_UP_RATIO`` as fast as the paper's undisturbed design does, ``v_f + (v_paper
+    - v_f) / 1.3`` with ``v_f`` the formation's speed on its fastest axis, among the leads whose
+    zones fit the formation (twice the half-width within the closest two slots' separation,
+    so the formation stays reachable); when none reaches it, the fitting lead with the largest
+    speed at rest. 0 when the design already allows that speed. ``rows_for(lead)`` gives the
+    per-axis (16c) rows (or None), ``zone_for(rows, lead)`` the (true speed, zone half-width)."""
+    n = s.model.dimensions
+    H, h = np.asarray(design.xi_v.H), np.asarray(design.xi_v.h)
+    pos = H[:, 0] > 1e-12
+    v_paper = float(np.min(h[pos] / H[pos, 0])) if pos.any() else math.inf
+    v_f = float(np.max(np.abs(s.formation.reference_velocity_m_s[:n])))
+    target = v_f + (v_paper - v_f) / CATCH_UP_RATIO if v_paper > v_f else v_paper
+    slots = np.asarray(s.formation.slots_m, dtype=float)[:, :n]
+    cap = math.inf
+    if len(slots) > 1:
+        d = np.max(np.abs(slots[:, None, :] - slots[None, :, :]), axis=2)
+        cap = 0.5 * float(np.min(d[np.triu_indices(len(slots), 1)]))
+    best, best_v = 0.0, -math.inf
+    for k in range(int(round(LEAD_MAX_S / LEAD_GRID_S)) + 1):
+        lead = round(k * LEAD_GRID_S, 10)
+        Gn = rows_for(lead)
+        if Gn is None:
+            continue
+        gv = np.abs(Gn[:, 0])
+        v_rest = float(np.min(1.0 / gv[gv > 0])) if np.any(gv > 0) else math.inf
+        if zone_for(Gn, lead)[1] > cap:
+            break  # zones only grow with the lead
+        if v_rest >= target:
+            return lead
+        if v_rest > best_v + 1e-9:
+            best, best_v = lead, v_rest
+    return best
 
 
 def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
@@ -288,45 +401,78 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         extra_bounds=ext,
         kappa=kappa,
     )
-    # (16c)(16d) on the nominal (v, extras): |g_v (v + e_v) + g_x (x + e_x)| + |g_p| off <= 1
-    G = xi.G
-    e_rest = np.concatenate([[tube.e_vel_m_s], tube.e_extra])
-    rhs = 1.0 - np.abs(G[:, ax.P]) * xi.position_offset_m - np.abs(G[:, 1:]) @ e_rest
-    if np.any(rhs <= 0):
-        raise SetComputationError("the tube leaves no nominal speed inside the robust Xi")
-    Gn = G[:, 1:] / rhs[:, None]  # per-axis rows on (v, extras), normalized to 1
-    Gn = Gn[np.linalg.norm(Gn, axis=1) > 1e-14]
-    # rows implied by the others in the (v, further states) section: each would be one LP row
-    # per vehicle and step of P_i(t)
-    Gn = _prune(Gn, _LP())
-    H_ax = np.vstack([Gn, -Gn])
-    h_ax = np.ones(len(H_ax))
-    # largest nominal speed in those rows with the extras in their range (for the zone)
+    active = not (inner.ideal and dist.zero)
     D = ax.dim
+    e_rest = np.concatenate([[tube.e_vel_m_s], tube.e_extra])
     bounds = [(None, None)] + [(-b, b) for b in ext]
-    res = linprog(np.r_[-1.0, np.zeros(D - 2)], A_ub=H_ax, b_ub=h_ax, bounds=bounds, method="highs")
-    v_rows = float(-res.fun) if res.status == 0 else lim.v_nominal_m_s
     v_nom = lim.v_nominal_m_s - tube.e_vel_m_s
     if v_nom <= 0:
         raise SetComputationError("the tube leaves no nominal speed inside the speed box (2)")
-    v_true = min(v_nom, v_rows) + tube.e_vel_m_s
-    zone = protection_zone(v_true, s.model.period_s, lim, s.protection)
     # a neighbour's worst step also includes the disturbance's acceleration
     extra_step = 0.5 * (dist.model_error_m_s2 + kappa * dist.gust_std_m_s2) * s.model.period_s**2
-    hw = zone.half_width_m + extra_step
+    # the largest change of a true speed in one period, over Ts: what moves a stop point
+    dv_step = (lim.a_emergency_m_s2 + dist.model_error_m_s2 + kappa * dist.gust_std_m_s2) * (
+        s.model.period_s
+    )
+
+    def rows_for(lead: float) -> np.ndarray | None:
+        """(16c)(16d) per axis on the nominal (v, extras), normalized to 1, for a stop
+        reference ``lead`` s ahead of the estimate: the true error at the stop's start is
+        ``e = [-lead v - (eps_p + lead eps_v), v, x]``, so every row reads
+        ``|(g_v - lead g_p)(v + e_v) + g_x (x + e_x)| + |g_p| off <= 1``."""
+        G = xi.G.copy()
+        G[:, ax.V] = xi.G[:, ax.V] - lead * xi.G[:, ax.P]
+        c = xi.estimate_cov_pv
+        off = xi.position_offset_m
+        if lead > 0 and c is not None:
+            off = kappa * math.sqrt(max(c[0, 0] + 2 * lead * c[0, 1] + lead**2 * c[1, 1], 0.0))
+        rhs = 1.0 - np.abs(G[:, ax.P]) * off - np.abs(G[:, 1:]) @ e_rest
+        if np.any(rhs <= 0):
+            return None
+        Gn = G[:, 1:] / rhs[:, None]
+        return Gn[np.linalg.norm(Gn, axis=1) > 1e-14]
+
+    def zone_for(Gn: np.ndarray, lead: float) -> tuple[float, float]:
+        """(largest true speed, zone half-width of the nominal stop point) for rows ``Gn``."""
+        H_ax = np.vstack([Gn, -Gn])
+        res = linprog(
+            np.r_[-1.0, np.zeros(D - 2)],
+            A_ub=H_ax,
+            b_ub=np.ones(len(H_ax)),
+            bounds=bounds,
+            method="highs",
+        )
+        v_rows = float(-res.fun) if res.status == 0 else lim.v_nominal_m_s
+        v_true = min(v_nom, v_rows) + tube.e_vel_m_s
+        zone = protection_zone(v_true, s.model.period_s, lim, s.protection)
+        # the zone is centred on the stop point p + lead v, which a period moves by the step of
+        # p plus lead times the step of v; true stop points are within e_p + lead e_v of it
+        hw = zone.half_width_m + extra_step + lead * dv_step
+        return v_true, hw + tube.e_pos_m + lead * tube.e_vel_m_s
+
+    lead = choose_stop_lead(s, design, rows_for, zone_for) if active else 0.0
+    if bel.stop_lead_s is not None:
+        lead = float(bel.stop_lead_s)
+    Gn = rows_for(lead)
+    if Gn is None:
+        raise SetComputationError("the tube leaves no nominal speed inside the robust Xi")
+    # rows implied by the others in the (v, further states) section: each would be one LP row
+    # per vehicle and step of P_i(t)
+    Gn = _prune(Gn, _LP())
+    v_true, hw_total = zone_for(Gn, lead)
     margin = lim.emergency_box_m + 0.5 * s.protection.collision_distance_m
     # a peer's further states (achieved acceleration, commands in force) are not broadcast and
-    # are predicted as 0: over the horizon that moves its predicted position by at most this
+    # are predicted as 0: over the horizon that moves its predicted stop point by at most this
     peer_effect = 0.0
     if len(ax.extra):
         Ak = np.eye(D)
         for _k in range(s.rhc.horizon + 1):
-            peer_effect = max(peer_effect, float(np.abs(Ak[ax.P, list(ax.extra)]) @ ext))
+            row = Ak[ax.P, list(ax.extra)] + lead * Ak[ax.V, list(ax.extra)]
+            peer_effect = max(peer_effect, float(np.abs(row) @ ext))
             Ak = ax.A @ Ak
     H_half = _expand_rows(Gn, n, D)
     for arr in (H_half, K_full):
         arr.setflags(write=False)
-    active = not (inner.ideal and dist.zero)
     return RobustDesign(
         active=active,
         inner=inner,
@@ -341,10 +487,11 @@ def design_robust(scenario: Scenario, design: SetsDesign) -> RobustDesign:
         xi_H_half=H_half,
         v_nominal_m_s=v_nom,
         a_nominal_m_s2=a_plan,
-        zone_half_width_m=hw + tube.e_pos_m,
-        obstacle_margin_m=margin + tube.e_pos_m,
+        zone_half_width_m=hw_total,
+        obstacle_margin_m=margin + tube.e_pos_m + lead * tube.e_vel_m_s,
         v_max_true_m_s=v_true,
         peer_extra_effect_m=peer_effect,
+        stop_lead_s=lead,
     )
 
 

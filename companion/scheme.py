@@ -41,10 +41,10 @@ import numpy as np
 from companion.config import Scenario
 from companion.estimator import Estimator
 from companion.graph import select_neighbours
+from companion.local_params import local_params
 from companion.local_problem import (
     LocalInput,
     LocalProblemCache,
-    LocalProblemParams,
     LocalResult,
     SolveStatus,
 )
@@ -113,76 +113,6 @@ class StepResult:
     recovery_episodes: int = 0  # episodes this vehicle has taken part in so far
 
 
-def local_params(
-    scenario: Scenario,
-    design: SetsDesign,
-    peer_velocity_resolution_m_s: float = 0.0,
-    robust: RobustDesign | None = None,
-) -> LocalProblemParams:
-    """Parameters of P_i(t) from a scenario and its off-line design (Sections III, V).
-
-    ``peer_velocity_resolution_m_s``: the step of the peers' velocities as received (0 for the
-    exact states of ``formation sim``); the right-of-way rule ignores closing speeds below
-    twice that (:func:`companion.local_problem.right_of_way_side`). With an active ``robust``
-    design the belief model, the robust (16c)(16d) rows and the tightened boxes, zones and
-    margins replace the paper's values; no hand-set margin is used then."""
-    lim, rhc = scenario.limits, scenario.rhc
-    common = dict(
-        horizon=rhc.horizon,
-        v_emergency_m_s=lim.v_emergency_m_s,
-        a_emergency_m_s2=lim.a_emergency_m_s2,
-        d_safe_m=rhc.d_safe_m,
-        rho=rhc.rho,
-        w_formation_keeping=rhc.w_formation_keeping,
-        w_formation_flying=rhc.w_formation_flying,
-        w_terminal=rhc.w_terminal,
-        w_input=rhc.w_input,
-        right_of_way=rhc.right_of_way,
-        right_of_way_min_closing_m_s=2.0 * peer_velocity_resolution_m_s,
-        time_limit_s=rhc.time_limit_s,
-        mip_rel_gap=rhc.mip_rel_gap,
-    )
-    if robust is not None and robust.active:
-        return LocalProblemParams(
-            model=robust.model,
-            v_nominal_m_s=robust.v_nominal_m_s,
-            a_nominal_m_s2=robust.a_nominal_m_s2,
-            xi_v_H=robust.xi_H_half,
-            xi_v_h=np.ones(robust.xi_H_half.shape[0]),
-            xi_v_symmetric=True,
-            zone_half_width_m=robust.zone_half_width_m,
-            obstacle_margin_m=robust.obstacle_margin_m,
-            K_emergency=robust.K_emergency,
-            # a neighbour's prediction may reach into an obstacle margin by what the link's
-            # rounding and its unknown further states (predicted as 0) can hide; its own
-            # P_j(t) keeps the exact row
-            neighbour_obstacle_tolerance_m=min(
-                rhc.neighbour_obstacle_tolerance_m + robust.peer_extra_effect_m,
-                robust.obstacle_margin_m,
-            ),
-            **common,
-        )
-    # a vehicle's emergency region plus its own size must stay clear of obstacles
-    obstacle_margin = lim.emergency_box_m + 0.5 * scenario.protection.collision_distance_m
-    return LocalProblemParams(
-        model=design.model,
-        v_nominal_m_s=lim.v_nominal_m_s,
-        a_nominal_m_s2=lim.a_nominal_m_s2,
-        xi_v_H=design.xi_v.H,
-        xi_v_h=design.xi_v.h,
-        zone_half_width_m=design.zone.half_width_m,
-        obstacle_margin_m=obstacle_margin,
-        K_emergency=design.controller.K,
-        xi_v_plan_margin=rhc.xi_v_plan_margin,
-        neighbour_obstacle_tolerance_m=min(rhc.neighbour_obstacle_tolerance_m, obstacle_margin),
-        # the braking terminal set X_f next to obstacles (companion/local_problem_terminal.py,
-        # [rhc] terminal_set, on by default since the third liveness round: docs/LIVENESS.md,
-        # section 4). The robust design has no terminal set.
-        terminal_set=rhc.terminal_set,
-        **common,
-    )
-
-
 def _failure_reason(res: LocalResult) -> StepReason:
     """Why a solve of P_i(t) gave no plan (steps 3-4)."""
     return {
@@ -241,6 +171,7 @@ class VehicleScheme:
         self._z: np.ndarray | None = None
         self.tube_resets = 0
         self.model = self.robust.model if active else self.design.model
+        self._stop_lead = self.robust.stop_lead_s if active else 0.0
         if active:
             xi_v_tolerance = 0.0  # the measurement never enters (16c): nothing to project
         self.mode = Mode.NOMINAL
@@ -414,7 +345,15 @@ class VehicleScheme:
     def _enter_emergency(self, x: np.ndarray) -> None:
         if self.mode is not Mode.EMERGENCY:
             self.mode = Mode.EMERGENCY
-            self.r_e_pos_m = np.array(x[: self.n_axes], dtype=float)
+            self.r_e_pos_m = self._stop_point(x[: self.n_axes], x)
+
+    def _stop_point(self, pos: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """An emergency's reference (n_axes,): ``pos``, ahead by the robust design's stop lead
+        times the velocity of ``x`` (docs/ROBUST.md, "A stop point ahead")."""
+        n = self.n_axes
+        if self._stop_lead == 0.0:
+            return np.array(pos, dtype=float)
+        return np.asarray(pos, dtype=float) + self._stop_lead * np.asarray(x[n : 2 * n], float)
 
     def _in_formation(self, t_s: float, x: np.ndarray, nbrs: Sequence[PeerInfo]) -> bool:
         ref = self._reference(t_s)[0]
@@ -491,7 +430,7 @@ class VehicleScheme:
             if p.emergency and p.r_e_pos_m is not None:
                 r_e[a, :n] = p.r_e_pos_m[:n]
             elif p.emergency:  # missed r_e: the peer stops where it is now, the best estimate
-                r_e[a, :n] = p.x[:n]
+                r_e[a, :n] = self._stop_point(p.x[:n], p.x)
         spread = None
         if self.estimator is not None and any(p.age_s > 0 for p in nbrs):
             # robust mode: a late peer state is propagated and known within a box (the link)
@@ -514,6 +453,8 @@ class VehicleScheme:
         )
         if waypoint_m is not None:
             inp = self._detour(inp, waypoint_m, t_s, nbrs)
+        if self.estimator is not None:
+            inp = self.robust.plan_input(inp)  # P_i(t)'s coordinates: stop points
         return inp, nbrs, stale
 
     def step(self, t_s: float, x: np.ndarray, peers: Sequence[PeerInfo]) -> StepResult:
@@ -654,7 +595,7 @@ class VehicleScheme:
         )
         nb_ids = inp.neighbour_ids
         warm = self._prev if nb_ids == self._prev_neighbours else None
-        res = self._cache_for(wp).solve(inp, warm_start=warm)
+        res = self.robust.physical_result(self._cache_for(wp).solve(inp, warm_start=warm))
         self._prev, self._prev_neighbours = (res if res.feasible else None), nb_ids
         if res.feasible:
             reason = StepReason.FEASIBLE
@@ -748,7 +689,8 @@ class VehicleScheme:
         n = self.n_axes
         if self.mode is not Mode.EMERGENCY:
             self.mode = Mode.EMERGENCY
-            self.r_e_pos_m = np.array(directive.hold_pos_m, dtype=float)
+            # the hold place is where the vehicle is: its stop point with a lead (robust design)
+            self.r_e_pos_m = self._stop_point(directive.hold_pos_m, x)
         self._prev = None
         u = self._emergency_u(x)
         self.counters[StepReason.RECOVERY_HOLD] += 1

@@ -58,8 +58,10 @@ def test_drag_feedforward_is_the_plants_drag_law():
 def test_sim_sends_the_feedforward_and_reaches_formation_on_px4():
     """launch_three on the PX4 SIH plant with velocity + feed-forward setpoints: with the
     preset's drag law fed forward the team joins; without it (same belief) PX4's velocity loop
-    trails the plan by drag v / kv and the tube breaks (emergencies). The preset's estimate
-    error is left out here: it is a disturbance of its own (test_plant), not the drag law."""
+    trails the plan by drag v / kv and the tube keeps re-anchoring. Before the stop lead
+    (docs/ROBUST.md) that team never formed in 30 s; with it, it forms, but late (25.0 s
+    against 12.4 s, twice the re-anchors). The preset's estimate error is left out here: it is
+    a disturbance of its own (test_plant), not the drag law."""
     s = load_scenario("configs/launch_three_px4.toml")
     assert s.plant.nav_velocity_error_m_s > 0  # the preset has it; this test flies without
     quiet = dataclasses.replace(
@@ -78,4 +80,9 @@ def test_sim_sends_the_feedforward_and_reaches_formation_on_px4():
     assert with_ff["collisions"] == 0 and without["collisions"] == 0
     assert with_ff["time_to_formation_s"] is not None
     assert with_ff["emergency_events"] == 0
-    assert without["emergency_events"] > 0 or without["time_to_formation_s"] is None
+    late = without["time_to_formation_s"]
+    assert (
+        without["emergency_events"] > 0
+        or late is None
+        or late > 1.5 * with_ff["time_to_formation_s"]
+    )

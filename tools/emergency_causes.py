@@ -85,7 +85,10 @@ class DiagScheme(VehicleScheme):
         reset_now = self.tube_resets > resets0
         ts = self.design.model.period_s
         k = int(round(t_s / ts))
-        if res.next_state is not None:
+        if self.estimator is None:
+            # the paper's design broadcasts the state it steps from (the truth on an ideal plant)
+            _BROADCAST[(k, self.id)] = np.array(x, float)
+        elif res.next_state is not None:
             _BROADCAST[(k + 1, self.id)] = np.array(res.next_state, float)
         if before is Mode.EMERGENCY and res.mode is Mode.NOMINAL:
             self._last_exit_t = t_s
@@ -143,7 +146,9 @@ class DiagScheme(VehicleScheme):
         changed = False
         for a, p in enumerate(nbrs):
             fresh = _BROADCAST.get((k, p.id))
-            if fresh is not None and (p.age_s > 1e-9 or True):
+            if fresh is not None:
+                if self.estimator is not None and len(fresh) == xn.shape[1]:
+                    fresh = self.robust.stop_map @ fresh  # P_i(t)'s stop-point coordinates
                 m = min(len(fresh), xn.shape[1])
                 if not np.allclose(xn[a, :m], fresh[:m]):
                     xn[a, :m] = fresh[:m]
