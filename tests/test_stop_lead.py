@@ -147,3 +147,16 @@ def test_stop_lead_key_is_validated_and_zero_keeps_the_former_design():
     # the paper's design (an ideal belief) never leads
     ideal = _scenario(tau=0.0)
     assert design_robust(ideal, design_sets(ideal)).stop_lead_s == 0.0
+
+
+def test_formation_sets_reports_the_lead(capsys):
+    import re
+    from pathlib import Path
+
+    from tools import sets_cmd
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "paper_six_uav_ardupilot.toml"
+    assert sets_cmd.main([str(cfg)]) == 0
+    out = capsys.readouterr().out
+    m = re.search(r"stop lead ([0-9.]+) s: r_e = p \+ lead v", out)
+    assert m and float(m.group(1)) > 0  # the ArduCopter belief's lag needs one

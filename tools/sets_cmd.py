@@ -299,6 +299,8 @@ def _human_robust(rd, val, err) -> str:
         f"  nominal: |v| <= {rd.v_nominal_m_s:.3f} m/s, |u| <= {rd.a_nominal_m_s2:.3f} m/s^2, "
         f"zone half-width {rd.zone_half_width_m:.3f} m, obstacle margin "
         f"{rd.obstacle_margin_m:.3f} m",
+        f"  stop lead {rd.stop_lead_s:.2f} s: r_e = p + lead v, zones and margins around that "
+        f"stop point; speed at rest {rd.nominal_speed_at_rest_m_s():.3f} m/s (docs/ROBUST.md)",
     ]
     if val is not None:
         lines.append(
