@@ -61,6 +61,9 @@ def local_params(
                 rhc.neighbour_obstacle_tolerance_m + robust.peer_extra_effect_m,
                 robust.obstacle_margin_m,
             ),
+            # X_f in stop-point coordinates where the belief is a double integrator (the
+            # design returns None on a lag's further states: no terminal set there)
+            terminal_set=rhc.terminal_set,
             **common,
         )
     # a vehicle's emergency region plus its own size must stay clear of obstacles
@@ -78,7 +81,7 @@ def local_params(
         neighbour_obstacle_tolerance_m=min(rhc.neighbour_obstacle_tolerance_m, obstacle_margin),
         # the braking terminal set X_f next to obstacles (companion/local_problem_terminal.py,
         # [rhc] terminal_set, on by default since the third liveness round: docs/LIVENESS.md,
-        # section 4). The robust design has no terminal set.
+        # section 4).
         terminal_set=rhc.terminal_set,
         **common,
     )

@@ -44,13 +44,25 @@ def emergency_rollout(
 
 
 def reachable_intervals(
-    x0: np.ndarray, period_s: float, horizon: int, a_max: float, v_max: np.ndarray
+    x0: np.ndarray,
+    period_s: float,
+    horizon: int,
+    a_max: float,
+    v_max: np.ndarray,
+    b_pos: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact per-axis reachable position intervals of the double integrator (1).
 
     Under ``|u| <= a_max`` and ``|v_k| <= v_max`` (k >= 1), the largest position at step k comes
     from the greedy input ``u = clip((v_max - v)/Ts, -a_max, a_max)`` (position is increasing in
     every earlier velocity), the smallest symmetrically.
+
+    ``b_pos`` is the input's gain on the position, ``Ts^2 / 2`` (the default) for (1) and
+    ``Ts^2 / 2 + L Ts`` for the stop point ``p + L v`` of the robust design
+    (:func:`di_position_gain`). The greedy stays exact: ``u_j``'s weight in the position of
+    step k, ``b_pos + Ts^2 (k - 1 - j)``, falls with j, so the position is a sum of the input's
+    partial sums with non-negative weights, and the greedy input makes every partial sum as
+    large as the speed box allows.
 
     Parameters
     ----------
@@ -71,13 +83,30 @@ def reachable_intervals(
     target = np.concatenate([np.broadcast_to(v_max, (m, n)), -np.broadcast_to(v_max, (m, n))])
     out = np.empty((2 * m, horizon + 1, n))
     out[:, 0] = pos
-    half = 0.5 * Ts**2
+    half = 0.5 * Ts**2 if b_pos is None else b_pos
     for k in range(horizon):
         u = np.clip((target - vel) / Ts, -a_max, a_max)
         pos = pos + Ts * vel + half * u
         vel = vel + Ts * u
         out[:, k + 1] = pos
     return out[m:], out[:m]
+
+
+def di_position_gain(model: LinearModel) -> float | None:
+    """The input's gain on the position, ``b`` of ``p+ = p + Ts v + b u``, when ``model`` is the
+    double integrator per axis (``b = Ts^2 / 2``) or its stop-point form (``b = Ts^2 / 2 + L
+    Ts``, docs/ROBUST.md); None for any other model (a lag's further states)."""
+    n, T = model.n_axes, model.period_s
+    if model.n_states != 2 * n or model.n_inputs != n:
+        return None
+    A_di = np.block([[np.eye(n), T * np.eye(n)], [np.zeros((n, n)), np.eye(n)]])
+    b = float(model.B[0, 0])
+    B_di = np.vstack([b * np.eye(n), T * np.eye(n)])
+    if b < 0.5 * T * T - 1e-12:
+        return None
+    if not (np.allclose(model.A, A_di, atol=1e-12) and np.allclose(model.B, B_di, atol=1e-12)):
+        return None
+    return b
 
 
 _REACH_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}

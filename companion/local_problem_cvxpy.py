@@ -125,7 +125,7 @@ def solve_reference(
     if td is not None and not inp.relax_xi_v:
         # X_f of vehicle i: for each obstacle a side it can still brake before
         xN = X[0][N]
-        M_t = M_obs + 2.0 * float(np.max(td.slope)) * vbox + float(np.max(-td.icpt))
+        M_t = M_obs + 2.0 * float(np.max(np.abs(td.slope))) * vbox + float(np.max(-td.icpt))
         m = p.obstacle_margin_m + TERMINAL_CLEARANCE_M
         for o in range(obs.shape[0]):
             b = cp.Variable(2 * n, boolean=True)

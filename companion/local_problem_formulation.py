@@ -14,6 +14,7 @@ import highspy
 import numpy as np
 
 from companion.local_problem_bounds import (
+    di_position_gain,
     emergency_rollout,
     free_response_spread,
     reachable_intervals,
@@ -413,8 +414,8 @@ def _terminal_data(st, obs, p, lo_p, hi_p, place) -> None:
     pos = sides_sg > 0
     sp_lo = np.where(pos, lo_p[sides_a], -hi_p[sides_a])  # (ns,) sigma p_N
     sp_hi = np.where(pos, hi_p[sides_a], -lo_p[sides_a])
-    d_lo = -td.slope * td.v_max - td.icpt  # (t,) slope sigma v - icpt, |v| <= v_max
-    d_hi = td.slope * td.v_max - td.icpt
+    d_lo = -np.abs(td.slope) * td.v_max - td.icpt  # (t,) slope sigma v - icpt, |v| <= v_max
+    d_hi = np.abs(td.slope) * td.v_max - td.icpt
     Lz = (sp_lo[:, None] + d_lo[None]).min(axis=1)  # z <= min over the rows
     Uz = (sp_hi[:, None] + d_hi[None]).min(axis=1)
     m = p.obstacle_margin_m
@@ -448,13 +449,16 @@ def build_data(st: Structure, params: LocalProblemParams, d: dict, relax: bool) 
     traj_lo = np.empty((nv, N + 1, n))
     traj_hi = np.empty((nv, N + 1, n))
     nom = np.flatnonzero(~em)
-    if p.n_states == 2 * n:
-        # the greedy extremes are monotone in the initial position and velocity
+    b_pos = di_position_gain(p.model)
+    if b_pos is not None:
+        # the greedy extremes are monotone in the initial position and velocity; b_pos is the
+        # stop-point form's larger input gain in the robust design (a position-only
+        # Ts^2/2 here made the big-M values and the pruning too tight: false infeasibility)
         lo, _ = reachable_intervals(
-            X0[nom] - S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None]
+            X0[nom] - S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None], b_pos
         )
         _, hi = reachable_intervals(
-            X0[nom] + S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None]
+            X0[nom] + S0[nom], p.model.period_s, N, p.a_nominal_m_s2, vbox[None], b_pos
         )
     else:
         lo, hi = reachable_intervals_linear(p.model, X0[nom], N, p.a_nominal_m_s2)
