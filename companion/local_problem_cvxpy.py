@@ -5,7 +5,10 @@ Never imported by the flight path (it imports cvxpy). The same problem as
 reachable-set big-M (one generous constant M per family from a crude bound on every position),
 every binary free. It shares only the right-of-way rule, the emergency rollout definition and
 the rows of the braking terminal set (:func:`companion.local_problem_terminal.terminal_design`;
-written here as one constant-M row per clearance row and side, no auxiliary column).
+written here as one constant-M row per clearance row and side, no auxiliary column). Any plan
+model of :class:`LocalProblemParams`: the double integrator, its stop-point form, and belief
+models with a lag's further states (the speed box on the velocities, the symmetric (16c) rows
+``-h <= H x <= h`` of the robust design).
 """
 
 from __future__ import annotations
@@ -32,8 +35,11 @@ def solve_reference(
     """Solve P_i(t) with cvxpy (HiGHS MILP). Returns (status, objective, u0 (n,) or None)."""
     p = params
     d = validate_input(p, inp)
-    n, N = p.n_axes, p.horizon
+    n, N, nx = p.n_axes, p.horizon, p.n_states  # nx > 2 n: a belief model's further states
     A, B, K = p.model.A, p.model.B, p.K_emergency
+    H, h = p.xi_v_H, p.xi_v_h
+    if p.xi_v_symmetric:  # -h <= H x <= h
+        H, h = np.vstack([H, -H]), np.tile(h, 2)
     k_nb = d["x_neighbours"].shape[0]
     nv = k_nb + 1
     X0 = [d["x_self"]] + list(d["x_neighbours"])
@@ -46,7 +52,7 @@ def solve_reference(
     X, U = [], []
     for v in range(nv):
         if em[v]:
-            xs = np.empty((N + 1, 2 * n))
+            xs = np.empty((N + 1, nx))
             us = np.empty((N, n))
             xs[0] = X0[v]
             r_e = d["r_e"][v - 1]
@@ -56,7 +62,7 @@ def solve_reference(
             X.append(cp.Constant(xs))
             U.append(cp.Constant(us))
             continue
-        x = cp.Variable((N + 1, 2 * n))
+        x = cp.Variable((N + 1, nx))
         u = cp.Variable((N, n))
         X.append(x)
         U.append(u)
@@ -67,18 +73,15 @@ def solve_reference(
         for k in range(N):
             cons.append(x[k + 1] == A @ x[k] + B @ u[k])
         cons += [cp.abs(u) <= p.a_nominal_m_s2]  # (2)
-        cons += [cp.abs(x[1:, n:]) <= vbox]  # (2) / (3) when relaxed
+        cons += [cp.abs(x[1:, n : 2 * n]) <= vbox]  # (2) / (3) when relaxed
         if not inp.relax_xi_v:
             # (16c)(16d): the measured k = 0 against Xi_v, the planned k >= 1 with the margin
-            cons += [x[:1, n:] @ p.xi_v_H.T <= p.xi_v_h[None, :]]
-            cons += [x[1:, n:] @ p.xi_v_H.T <= (1 - p.xi_v_plan_margin) * p.xi_v_h[None, :]]
+            cons += [x[:1, n:] @ H.T <= h[None, :]]
+            cons += [x[1:, n:] @ H.T <= (1 - p.xi_v_plan_margin) * h[None, :]]
 
     # crude bound on every position over the horizon -> one constant big-M per family
-    span = (
-        max(np.max(np.abs(x[:n])) for x in X0)
-        + N * p.model.period_s * (max(p.v_emergency_m_s, max(np.max(np.abs(x[n:])) for x in X0)))
-        + 10.0
-    )
+    v_top = max(p.v_emergency_m_s, max(np.max(np.abs(x[n : 2 * n])) for x in X0))
+    span = max(np.max(np.abs(x[:n])) for x in X0) + N * p.model.period_s * v_top + 10.0
     obs = d["obstacles"]
     if obs.size:
         span = max(span, float(np.max(np.abs(obs))) + 10.0)
@@ -146,7 +149,8 @@ def solve_reference(
         obj = obj + p.w_terminal * cp.sum(cp.abs(X[v][N, :n] - tgt[N]))
         obj = obj + p.w_input * cp.sum(cp.abs(U[v]))
         if p.w_velocity_tracking > 0:
-            obj = obj + p.w_velocity_tracking * cp.sum(cp.abs(X[v][1:, n:] - d["vref"][None]))
+            vel = X[v][1:, n : 2 * n]
+            obj = obj + p.w_velocity_tracking * cp.sum(cp.abs(vel - d["vref"][None]))
     for j in range(1, nv):
         rel = X[0][1:, :n] - X[j][1:, :n] - (slots[0] - slots[j])[None, :]
         obj = obj + p.w_formation_keeping * cp.sum(cp.abs(rel))

@@ -192,3 +192,29 @@ def test_slack_rows_hold_at_the_optimum_found_without_them(which, request):
         n_rows += len(lhs)
         assert all(val >= -1e-7 for val in lhs.values()), lhs
     assert n_rows > 0
+
+
+@pytest.mark.parametrize("which", ["px4_instances", "combined_instances"])
+def test_belief_instances_same_answers_as_the_cvxpy_reference(which, request):
+    """The independent cvxpy formulation (no pruning, no reachable big-M, every row) on belief
+    instances of the robust scheme, in its stop-point coordinates with the lag's further
+    states: same verdicts and optima. The plain-HiGHS check above shares the reachable sets
+    with the fast path; a reachable set too tight for the plan model (the stop-point form's
+    fault, tests/test_terminal_stop_point.py) would pass it and fail here."""
+    from companion.local_problem_cvxpy import solve_reference
+
+    params, insts = request.getfixturevalue(which)
+    params = dataclasses.replace(params, mip_rel_gap=0.0)
+    assert params.n_states > 2 * params.n_axes and params.xi_v_symmetric
+    from companion.local_problem import LocalProblemCache
+
+    fast = LocalProblemCache(params)
+    n_feas = 0
+    for i, inp in enumerate(insts[:12]):
+        ra = fast.solve(inp)
+        status, obj, _ = solve_reference(params, inp)
+        assert ra.status is status, (i, ra.status, status)
+        if ra.feasible:
+            n_feas += 1
+            assert ra.objective == pytest.approx(obj, rel=1e-6, abs=1e-6), i
+    assert n_feas >= 6
