@@ -83,10 +83,10 @@ def reachable_intervals(
     target = np.concatenate([np.broadcast_to(v_max, (m, n)), -np.broadcast_to(v_max, (m, n))])
     out = np.empty((2 * m, horizon + 1, n))
     out[:, 0] = pos
-    half = 0.5 * Ts**2 if b_pos is None else b_pos
+    b = 0.5 * Ts**2 if b_pos is None else b_pos  # the input's gain on the position
     for k in range(horizon):
         u = np.clip((target - vel) / Ts, -a_max, a_max)
-        pos = pos + Ts * vel + half * u
+        pos = pos + Ts * vel + b * u
         vel = vel + Ts * u
         out[:, k + 1] = pos
     return out[m:], out[:m]

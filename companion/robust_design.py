@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.optimize import linprog
@@ -93,22 +94,32 @@ class RobustDesign:
     def n_axes(self) -> int:
         return self.model.n_axes
 
-    @property
-    def stop_map(self) -> np.ndarray:
-        """M (nx, nx): belief state -> P_i(t)'s coordinates, each position replaced by the
-        stop point ``p + lead v`` (velocities and further states unchanged)."""
+    def _shear(self, lead: float) -> np.ndarray:
+        """(nx, nx): identity with ``lead`` from each velocity into its position."""
         nx, n = self.model.n_states, self.n_axes
         M = np.eye(nx)
-        M[np.arange(n), n + np.arange(n)] = self.stop_lead_s
+        M[np.arange(n), n + np.arange(n)] = lead
+        M.setflags(write=False)
         return M
+
+    @cached_property
+    def stop_map(self) -> np.ndarray:
+        """M (nx, nx): belief state -> P_i(t)'s coordinates, each position replaced by the
+        stop point ``p + lead v`` (velocities and further states unchanged). Built once: the
+        control step maps every input and plan through it."""
+        return self._shear(self.stop_lead_s)
+
+    @cached_property
+    def stop_map_inv(self) -> np.ndarray:
+        """M^-1 (nx, nx): ``p = s - lead v``."""
+        return self._shear(-self.stop_lead_s)
 
     @property
     def plan_model(self) -> LinearModel:
         """The belief model in stop-point coordinates, ``(M A M^-1, M B)``."""
         if self.stop_lead_s == 0.0:
             return self.model
-        M = self.stop_map
-        Mi = np.linalg.inv(M)
+        M, Mi = self.stop_map, self.stop_map_inv
         m = self.model
         return LinearModel(M @ m.A @ Mi, M @ m.B, m.period_s, m.n_axes, name=m.name + "_stop")
 
@@ -139,7 +150,7 @@ class RobustDesign:
         """A plan of P_i(t) back in belief coordinates (positions, not stop points)."""
         if self.stop_lead_s == 0.0 or res.states_self is None:
             return res
-        Mi = np.linalg.inv(self.stop_map)
+        Mi = self.stop_map_inv
         nb = res.states_neighbours
         return replace(
             res,
@@ -152,7 +163,7 @@ class RobustDesign:
         """The emergency gain on stop-point coordinates, ``K M^-1`` (n, nx)."""
         if self.stop_lead_s == 0.0:
             return self.K_emergency
-        return self.K_emergency @ np.linalg.inv(self.stop_map)
+        return self.K_emergency @ self.stop_map_inv
 
     @property
     def xi_H(self) -> np.ndarray:
@@ -293,7 +304,6 @@ def _expand_rows(Gax: np.ndarray, n: int, D: int) -> np.ndarray:
 
 
 LEAD_GRID_S = 0.05  # the stop lead's resolution
-LEAD_MAX_S = STOP_LEAD_MAX_S
 # how much slower than the undisturbed design's a robust team may catch up with its formation
 # (issue 10: formation within 1.3 x the ideal plant's time)
 CATCH_UP_RATIO = 1.3
@@ -323,7 +333,7 @@ def choose_stop_lead(s: Scenario, design: SetsDesign, rows_for, zone_for) -> flo
         d = np.max(np.abs(slots[:, None, :] - slots[None, :, :]), axis=2)
         cap = 0.5 * float(np.min(d[np.triu_indices(len(slots), 1)]))
     best, best_v = 0.0, -math.inf
-    for k in range(int(round(LEAD_MAX_S / LEAD_GRID_S)) + 1):
+    for k in range(int(round(STOP_LEAD_MAX_S / LEAD_GRID_S)) + 1):
         lead = round(k * LEAD_GRID_S, 10)
         Gn = rows_for(lead)
         if Gn is None:

@@ -44,7 +44,9 @@ def _setup(**changes):
     return p, d, LocalProblemCache(p)
 
 
-def _input(p, x, obstacles):
+def lone_vehicle_input(p, x, obstacles):
+    """P_i(t) of one vehicle without neighbours at ``x``, its slot ``SLOT`` beyond ``BOX``, the
+    reference at rest (also used by tests/test_terminal_stop_point.py)."""
     n = p.horizon
     return LocalInput(
         x_self=x,
@@ -74,11 +76,11 @@ def _next_step_failures(obstacles, **changes) -> tuple[int, int]:
         pos = np.array([rng.uniform(face - 2.2, face - 1.2), rng.uniform(-3.0, 3.0)])
         v = np.array([rng.uniform(0.7, 0.98) * vb[0], rng.uniform(-0.9, 0.9) * vb[1]])
         x = np.concatenate([pos, v])
-        res = cache.solve(_input(p, x, obstacles))
+        res = cache.solve(lone_vehicle_input(p, x, obstacles))
         if not res.feasible:
             continue
         feasible += 1
-        nxt = cache.solve(_input(p, np.asarray(res.states_self[1], float), obstacles))
+        nxt = cache.solve(lone_vehicle_input(p, np.asarray(res.states_self[1], float), obstacles))
         failed += not nxt.feasible
     return feasible, failed
 
@@ -162,6 +164,8 @@ def test_a_state_that_can_just_brake_before_a_face_is_feasible():
     face = BOX[0, 0, 0] - p.obstacle_margin_m
     states = _braking_onto_face_states(p, face, 200)
     infeasible = [
-        x.round(4).tolist() for x in states if not cache.solve(_input(p, x, BOX)).feasible
+        x.round(4).tolist()
+        for x in states
+        if not cache.solve(lone_vehicle_input(p, x, BOX)).feasible
     ]
     assert infeasible == []

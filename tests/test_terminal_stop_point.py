@@ -21,16 +21,14 @@ import numpy as np
 import pytest
 
 from companion.config import DEFAULT_CONFIG, FT, parse_scenario
-from companion.local_problem import LocalInput, LocalProblemCache, SolveStatus
+from companion.local_problem import LocalProblemCache, SolveStatus
 from companion.local_problem_cvxpy import solve_reference
 from companion.local_problem_terminal import TerminalDesign, terminal_design
 from companion.model import LinearModel
 from companion.robust_design import design_robust_cached
 from companion.scheme import local_params
 from companion.sets import design_sets
-
-BOX = np.array([[[3.0, -4.0], [6.0, 4.0]]])  # [m] north 3..6, east -4..4
-SLOT = np.array([12.0, 0.5])  # beyond the box: the plan presses towards it
+from tests.test_recursive_feasibility import BOX, lone_vehicle_input
 
 
 def _gust_scenario(terminal_set: bool = True):
@@ -101,23 +99,6 @@ def _di(T: float) -> LinearModel:
     return LinearModel(A, B, T, 2, "double integrator")
 
 
-def _input(p, x):
-    n = p.horizon
-    return LocalInput(
-        x_self=x,
-        x_neighbours=np.zeros((0, 4)),
-        neighbour_emergency=np.zeros(0, bool),
-        neighbour_r_e=np.zeros((0, 4)),
-        self_id=1,
-        neighbour_ids=(),
-        slot_self_m=SLOT,
-        slot_neighbours_m=np.zeros((0, 2)),
-        reference_m=np.zeros((n + 1, 2)),
-        reference_velocity_m_s=np.zeros(2),
-        obstacles=BOX,
-    )
-
-
 def _next_step_failures(p, samples: int = 60) -> tuple[int, int]:
     """(feasible samples, samples whose P_i(t + Ts) from the plan's x_1 is infeasible): one
     vehicle flying at the box in stop-point coordinates, the slot beyond it."""
@@ -129,11 +110,11 @@ def _next_step_failures(p, samples: int = 60) -> tuple[int, int]:
     for _ in range(samples):
         pos = np.array([rng.uniform(face - 2.6, face - 1.0), rng.uniform(-3.0, 3.0)])
         v = np.array([rng.uniform(0.6, 0.98) * vb, rng.uniform(-0.9, 0.9) * vb])
-        res = cache.solve(_input(p, np.concatenate([pos, v])))
+        res = cache.solve(lone_vehicle_input(p, np.concatenate([pos, v]), BOX))
         if not res.feasible:
             continue
         feasible += 1
-        nxt = cache.solve(_input(p, np.asarray(res.states_self[1], float)))
+        nxt = cache.solve(lone_vehicle_input(p, np.asarray(res.states_self[1], float), BOX))
         failed += not nxt.feasible
     return feasible, failed
 
@@ -186,7 +167,7 @@ def test_cross_check_with_cvxpy_in_stop_point_coordinates(robust_params):
     for i in range(12):
         pos = np.array([rng.uniform(face - 3.0, face - 0.5), rng.uniform(-5.0, 5.0)])
         v = np.array([rng.uniform(0.2, 1.3), rng.uniform(-0.8, 0.8)])
-        inp = _input(p, np.concatenate([pos, v]))
+        inp = lone_vehicle_input(p, np.concatenate([pos, v]), BOX)
         res = cache.solve(inp)
         status, obj, _ = solve_reference(p, inp)
         assert res.status is status, (i, res.status, status)
